@@ -22,7 +22,7 @@ import jax
 
 from envs import pusht as P
 from experiments.bench_train import synthetic_dataset
-from experiments.common import report_benchmark
+from experiments.common import report_benchmark, sampler_arg
 from wpjax.algos import diffusion
 from wpjax.evaluate import throughput
 
@@ -42,8 +42,13 @@ def run(args: argparse.Namespace) -> dict:
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
+            # the bare env does not depend on the sampler: time it once per n_envs
+            first = not any(row["n_envs"] == n for row in rows)
             r = throughput(env, policy, params, n_envs=n, key=jax.random.PRNGKey(1),
-                           n_steps=args.steps, repeats=args.repeats)
+                           n_steps=args.steps, repeats=args.repeats, env_only=first)
+            if not first:
+                r["env_steps_per_s"] = next(row["env_steps_per_s"] for row in rows
+                                            if row["n_envs"] == n)
             row = {**r, "n_envs": n, "sampler": f"{sampler}-{steps}",
                    "episodes_per_s_with_policy": r["env_steps_per_s_with_policy"] / P.MAX_STEPS,
                    "episodes_per_s_env_only": r["env_steps_per_s"] / P.MAX_STEPS}
@@ -68,19 +73,12 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _sampler(s: str) -> tuple[str, int]:
-    name, _, steps = s.partition("-")
-    if name not in ("ddim", "ddpm") or not steps.isdigit():
-        raise argparse.ArgumentTypeError(f"sampler must look like ddim-10 or ddpm-100, got {s!r}")
-    return name, int(steps)
-
-
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--n-envs", type=int, nargs="+", default=[1024, 4096, 16384], dest="n_envs",
                    help="parallel env counts (default 1024 4096 16384)")
-    p.add_argument("--samplers", type=_sampler, nargs="+",
+    p.add_argument("--samplers", type=sampler_arg, nargs="+",
                    default=[("ddim", 10), ("ddpm", 100)], help="e.g. ddim-10 ddpm-100")
     p.add_argument("--max-envs-ddpm", type=int, default=4096, dest="max_envs_ddpm",
                    help="skip DDPM (>10 steps) above this many envs (default 4096)")

@@ -60,6 +60,14 @@ def _csv_list(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 
 
+def sampler_arg(s: str) -> tuple[str, int]:
+    """argparse type of a diffusion sampler flag: 'ddim-10' -> ('ddim', 10)."""
+    name, _, steps = s.partition("-")
+    if name not in ("ddim", "ddpm") or not steps.isdigit() or int(steps) < 1:
+        raise argparse.ArgumentTypeError(f"sampler must look like ddim-10 or ddpm-100, got {s!r}")
+    return name, int(steps)
+
+
 def check_seeds(n: int) -> int:
     """Validate --seeds (>= 1)."""
     if n < 1:

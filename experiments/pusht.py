@@ -245,6 +245,9 @@ def run(args: argparse.Namespace) -> Path:
                                                       steps=args.steps)))
     if args.n_demos is not None:
         preset = dataclasses.replace(preset, n_demos=args.n_demos)
+    if args.eval_sampler is not None:
+        preset = dataclasses.replace(preset, eval_sampler=args.eval_sampler[0],
+                                     eval_steps=args.eval_sampler[1])
     methods = args.methods or [m for m, _ in preset.policies]
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
@@ -365,6 +368,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation starts")
     p.add_argument("--steps", type=int, default=None,
                    help="training steps (default: the preset's)")
+    p.add_argument("--eval-sampler", type=common.sampler_arg, default=None, dest="eval_sampler",
+                   help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
+                        "paper: ddpm-100, DP's)")
     p.add_argument("--max-seconds", type=float, default=None, dest="max_seconds",
                    help="wall-clock budget: checkpoint and stop before it (continue with "
                         "--resume --out DIR)")

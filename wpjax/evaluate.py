@@ -463,12 +463,14 @@ def throughput(
     key: jax.Array,
     n_steps: int = 100,
     repeats: int = 3,
+    env_only: bool = True,
 ) -> dict[str, float]:
     """Env steps/s over n_envs x n_steps, without / with the policy in the loop (best of repeats).
 
-    Without policy: reset + `lax.scan` of vmapped `env.step` on zero actions. With policy: the
-    full `rollout` program (policy every `action_horizon` steps); envs that finish early are
-    frozen but still computed, so both count `n_envs * n_steps` steps.
+    Without policy: reset + `lax.scan` of vmapped `env.step` on zero actions (skipped, and its
+    entries NaN, with `env_only=False`). With policy: the full `rollout` program (policy every
+    `action_horizon` steps); envs that finish early are frozen but still computed, so both
+    count `n_envs * n_steps` steps.
     """
     if n_steps < 1 or repeats < 1:
         raise ValueError(f"n_steps and repeats must be >= 1, got {n_steps}, {repeats}")
@@ -476,7 +478,7 @@ def throughput(
     action_size = int(env.action_size)
 
     @jax.jit
-    def env_only(k):
+    def bare_env(k):
         s = v_reset(jax.random.split(k, n_envs))
         a = jnp.zeros((n_envs, action_size), jnp.float32)
 
@@ -487,7 +489,7 @@ def throughput(
         return s.obs
 
     with_policy = make_rollout(env, policy, n_envs=n_envs, max_steps=n_steps, success_key=None)
-    t_env = _time(lambda: env_only(key), repeats)
+    t_env = _time(lambda: bare_env(key), repeats) if env_only else float("nan")
     t_pol = _time(lambda: with_policy(params, key).length, repeats)
     steps = float(n_envs * n_steps)
     return {
