@@ -11,7 +11,7 @@
 # A persistent XLA compilation cache in runs/jaxcache lets the profile reuse bench_train's
 # compiled programs. QUICK=1 runs every step at tiny sizes (a CPU check of this script).
 # PACK=FILE.tgz re-packs OUT_DIR into FILE.tgz after every step (so a call cut short still
-# returns what finished).
+# returns what finished). SKIP="orig lift" skips those steps.
 set -uo pipefail
 out=${1:?usage: gpu_benchmarks.sh OUT_DIR [PROCESSES]}
 procs=${2:-$(nproc)}
@@ -27,6 +27,7 @@ export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
 step() {  # step NAME SECONDS CMD...: run CMD under a time limit, log to $out/log-NAME.txt
   local name=$1 limit=$2
   shift 2
+  if [[ " ${SKIP:-} " == *" $name "* ]]; then echo "== $name: skipped"; return; fi
   local t0=$SECONDS
   timeout "$limit" "$@" 2>&1 | grep --line-buffered -v "Failed to import" > "$out/log-$name.txt"
   echo "== $name: exit ${PIPESTATUS[0]} after $((SECONDS - t0)) s"

@@ -4,11 +4,11 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
-# Measured in REFERENCE.md section 12: much faster MJX kinematics on CPU with jax 0.10.
-if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-    ).strip()
+# Measured in REFERENCE.md section 12: much faster MJX kinematics on CPU with jax 0.10
+# (set only where the installed jaxlib knows the flag; see experiments.xla_flags).
+from experiments.xla_flags import apply_cpu_flags  # noqa: E402
+
+apply_cpu_flags()
 
 import jax  # noqa: E402
 
