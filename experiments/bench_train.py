@@ -9,9 +9,11 @@ Configs (paper scale, REFERENCE.md sections 3 and 5):
   * Diffusion Policy Push-T: DP-T 8 layers / 4 heads / 256 embd vs DP-Wavelet (5 levels),
     horizon 16, 2 obs steps, batch 256, obs 20, action 2.
 One "step" is a full optimiser step (forward, task + wavelet losses, backward, AdamW, EMA for
-DP) inside the engine's jitted, scanned `train_chunk`, one seed, after compilation; the median
-over repeats of `--chunk` steps is reported. The dataset is synthetic (random episodes of the
-right shapes): throughput does not depend on the values.
+DP) inside the engine's jitted, scanned `train_chunk`, after compilation; the median over
+repeats of `--chunk` steps is reported. `--seeds N` vmaps N seeds in one program, as training
+does (samples/s then counts all seeds); `--conv-impl conv matmul` times the wavelet trunks with
+each implementation of their dilated convs (`wpjax.lifting.causal_conv1d`). The dataset is
+synthetic (random episodes of the right shapes): throughput does not depend on the values.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import report_benchmark
@@ -62,12 +63,12 @@ def cases(quick: bool) -> list[tuple[str, str, object, TrainConfig, int, int]]:
 
 
 def time_case(policy_cfg, train_cfg: TrainConfig, obs_dim: int, action_dim: int, *,
-              make_policy, chunk: int, repeats: int) -> dict:
-    """Compile once, then time `repeats` chunks of `chunk` steps (one seed)."""
+              make_policy, chunk: int, repeats: int, seeds: int = 1) -> dict:
+    """Compile once, then time `repeats` chunks of `chunk` steps (`seeds` vmapped seeds)."""
     ds = synthetic_dataset(obs_dim, action_dim)
     policy = make_policy(policy_cfg)
     trainer = make_train(policy, train_cfg, ds)
-    states = trainer.init_states(jnp.stack([jax.random.PRNGKey(0)]))
+    states = trainer.init_states(jax.random.split(jax.random.PRNGKey(0), seeds))
     t0 = time.perf_counter()
     states, m = trainer.train_chunks(states, chunk)
     jax.block_until_ready(m)
@@ -82,11 +83,20 @@ def time_case(policy_cfg, train_cfg: TrainConfig, obs_dim: int, action_dim: int,
     return {
         "params": param_count(jax.tree.map(lambda x: x[0], states.params["net"])),
         "batch": train_cfg.batch_size,
+        "seeds": seeds,
         "compile_s": compile_s,
         "ms_per_step": 1e3 * step_s,
-        "samples_per_s": train_cfg.batch_size / step_s,
+        "samples_per_s": seeds * train_cfg.batch_size / step_s,
         "final_loss": float(np.asarray(m["loss"]).mean()),
     }
+
+
+def with_conv_impl(policy_cfg, impl: str):
+    """`policy_cfg` with its trunk's conv implementation set (trunks without convs unchanged)."""
+    if not hasattr(policy_cfg.trunk, "conv_impl"):
+        return policy_cfg
+    return dataclasses.replace(policy_cfg,
+                               trunk=dataclasses.replace(policy_cfg.trunk, conv_impl=impl))
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -96,15 +106,24 @@ def run(args: argparse.Namespace) -> dict:
         if args.only and name not in args.only:
             continue
         make = bet.make_policy if group.startswith("BeT") else diffusion.make_policy
-        r = time_case(pcfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
-                      repeats=args.repeats)
-        r.update(group=group, name=name)
-        rows.append(r)
-        print(f"{group:12s} {name:11s} {r['samples_per_s']:10.0f} samples/s "
-              f"({r['ms_per_step']:.2f} ms/step, batch {r['batch']}, {r['params'] / 1e6:.2f} M "
-              f"params, compile {r['compile_s']:.0f} s)", flush=True)
+        impls = args.conv_impl if hasattr(pcfg.trunk, "conv_impl") else [None]
+        for impl in impls:
+            cfg = pcfg if impl is None else with_conv_impl(pcfg, impl)
+            r = time_case(cfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
+                          repeats=args.repeats, seeds=args.seeds)
+            r.update(group=group, name=name, conv_impl=impl)
+            rows.append(r)
+            print(f"{group:12s} {_label(r):24s} {r['samples_per_s']:10.0f} samples/s "
+                  f"({r['ms_per_step']:.2f} ms/step, batch {r['batch']} x {r['seeds']} seeds, "
+                  f"{r['params'] / 1e6:.2f} M params, compile {r['compile_s']:.0f} s)",
+                  flush=True)
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "rows": rows}
+
+
+def _label(r: dict) -> str:
+    impl = f" [{r['conv_impl']} conv]" if r.get("conv_impl") else ""
+    return f"{r['name']}{impl}"
 
 
 def to_markdown(result: dict) -> str:
@@ -112,13 +131,14 @@ def to_markdown(result: dict) -> str:
     base = {"WaveletNet": "MinGPT", "DP-Wavelet": "DP-T"}
     by_name = {r["name"]: r for r in result["rows"]}
     lines = [f"Device {result['device']}", "",
-             "| config | trunk | params (M) | batch | ms/step | samples/s | vs baseline |",
+             "| config | trunk | params (M) | batch x seeds | ms/step | samples/s | vs baseline |",
              "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         b = by_name.get(base.get(r["name"], ""))
         ratio = f"{r['samples_per_s'] / b['samples_per_s']:.2f}x" if b else "baseline"
-        lines.append(f"| {r['group']} | {r['name']} | {r['params'] / 1e6:.2f} | {r['batch']} | "
-                     f"{r['ms_per_step']:.2f} | {r['samples_per_s']:.0f} | {ratio} |")
+        lines.append(f"| {r['group']} | {_label(r)} | {r['params'] / 1e6:.2f} | {r['batch']} x "
+                     f"{r.get('seeds', 1)} | {r['ms_per_step']:.2f} | {r['samples_per_s']:.0f} | "
+                     f"{ratio} |")
     return "\n".join(lines)
 
 
@@ -130,6 +150,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5, help="timed chunks (median is kept)")
     p.add_argument("--only", nargs="+", default=None,
                    help="subset of trunks: MinGPT WaveletNet DP-T DP-Wavelet")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="seeds vmapped in one program, as in training (default 1)")
+    p.add_argument("--conv-impl", nargs="+", choices=["conv", "matmul"], default=["conv"],
+                   dest="conv_impl",
+                   help="dilated-conv implementation(s) of the wavelet trunks to time "
+                        "(default: conv, the presets')")
     p.add_argument("--out", type=Path, default=None, help="folder for bench_train.{md,json}")
     return p
 

@@ -50,14 +50,24 @@ _LAYOUT = "(..., time, channels)"
 # --------------------------------------------------------------------------------------------
 
 
+CONV_IMPLS = ("conv", "matmul")
+
+
 def causal_conv1d(
-    x: jax.Array, kernel: jax.Array, *, dilation: int = 1, causal: bool = True
+    x: jax.Array, kernel: jax.Array, *, dilation: int = 1, causal: bool = True,
+    impl: str = "conv",
 ) -> jax.Array:
     """Dilated 1-D convolution along time: `(..., T, C_in) x (K, C_in, C_out) -> (..., T, C_out)`.
 
     `causal=True` pads (K-1)*dilation zeros on the left only, so output t depends on inputs
     <= t (WaveNet). `causal=False` pads symmetrically ("same"), the paper's non-causal ablation.
     Kernel tap `K-1` multiplies the current sample, tap `K-1-j` the sample `j*dilation` back.
+
+    `impl="conv"` is one `lax.conv_general_dilated`; `impl="matmul"` computes the same sum as
+    one matrix product of the K shifted copies of x, concatenated on channels (T, K*C_in), with
+    the kernel reshaped to (K*C_in, C_out). The two agree to float rounding. The matmul form
+    stays a plain (batched) matmul under `vmap` over kernels (seeds vmapped in training), where
+    XLA turns a convolution with a batched kernel into a grouped convolution.
     """
     check_rank("x", x, 2, _LAYOUT)
     if kernel.ndim != 3 or kernel.shape[1] != x.shape[-1]:
@@ -66,13 +76,25 @@ def causal_conv1d(
         )
     if dilation < 1:
         raise ValueError(f"dilation must be >= 1, got {dilation}")
-    span = (kernel.shape[0] - 1) * dilation
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"impl must be one of {CONV_IMPLS}, got {impl!r}")
+    k = kernel.shape[0]
+    span = (k - 1) * dilation
     pad = (span, 0) if causal else (span // 2, span - span // 2)
+    kernel = kernel.astype(x.dtype)
+    if impl == "matmul":
+        t = x.shape[-2]
+        xp = jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [pad, (0, 0)])
+        cols = jnp.concatenate(
+            [jax.lax.slice_in_dim(xp, j * dilation, j * dilation + t, axis=-2) for j in range(k)],
+            axis=-1,
+        )
+        return cols @ kernel.reshape(k * kernel.shape[1], kernel.shape[2])
     lead = x.shape[:-2]
     xb = x.reshape((-1,) + x.shape[-2:])
     y = jax.lax.conv_general_dilated(
         xb,
-        kernel.astype(x.dtype),
+        kernel,
         window_strides=(1,),
         padding=(pad,),
         rhs_dilation=(dilation,),

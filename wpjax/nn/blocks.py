@@ -226,13 +226,18 @@ class DecoderLayer(nn.Module):
 
 
 class CausalConv(nn.Module):
-    """Dilated conv `(..., T, C_in) -> (..., T, features)`; left-padded if causal, else "same"."""
+    """Dilated conv `(..., T, C_in) -> (..., T, features)`; left-padded if causal, else "same".
+
+    `impl`: "conv" (`lax.conv_general_dilated`) or "matmul" (same sum as one matmul of shifted
+    copies; see `wpjax.lifting.causal_conv1d`). Parameters are the same for both.
+    """
 
     features: int
     kernel_size: int = 3
     dilation: int = 1
     causal: bool = True
     use_bias: bool = True
+    impl: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -240,7 +245,7 @@ class CausalConv(nn.Module):
         kernel = self.param(
             "kernel", _w_init, (self.kernel_size, x.shape[-1], self.features), jnp.float32
         )
-        y = causal_conv1d(x, kernel, dilation=self.dilation, causal=self.causal)
+        y = causal_conv1d(x, kernel, dilation=self.dilation, causal=self.causal, impl=self.impl)
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
         return y
@@ -255,12 +260,12 @@ class ConvBlock(nn.Module):
     causal: bool = True
     skip: bool = True
     pdrop: float = 0.1
+    conv_impl: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
-        y = CausalConv(self.n_embd, self.kernel_size, self.dilation, self.causal, name="conv")(
-            layer_norm("ln")(x)
-        )
+        y = CausalConv(self.n_embd, self.kernel_size, self.dilation, self.causal,
+                       impl=self.conv_impl, name="conv")(layer_norm("ln")(x))
         y = nn.Dropout(self.pdrop)(y, deterministic=deterministic)
         return x + y if self.skip else y
 
@@ -290,6 +295,7 @@ class LiftingStack(nn.Module):
     dilation: int = 2
     causal: bool = True
     pdrop: float = 0.1
+    conv_impl: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
@@ -298,7 +304,7 @@ class LiftingStack(nn.Module):
         for i in range(self.depth):
             x = ConvBlock(
                 self.n_embd, self.kernel_size, self.dilation, self.causal,
-                skip=False, pdrop=self.pdrop, name=f"layer_{i}",
+                skip=False, pdrop=self.pdrop, conv_impl=self.conv_impl, name=f"layer_{i}",
             )(x, deterministic=deterministic)
         return x
 

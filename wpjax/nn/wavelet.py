@@ -45,6 +45,7 @@ Kind = Literal["identity", "mlp", "conv", "attention"]
 LiftingKind = Literal["learned", "haar", "db2"]
 DilationSchedule = Literal["constant", "exponential"]
 FuserKind = Literal["cross", "mean"]
+ConvImpl = Literal["conv", "matmul"]
 
 _KINDS = ("identity", "mlp", "conv", "attention")
 _LIFTINGS = ("learned", "haar", "db2")
@@ -81,6 +82,8 @@ def _check_lifting_options(cfg) -> None:
                           ("fuser", _FUSERS)):
         if getattr(cfg, name) not in allowed:
             raise ValueError(f"{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
+    if cfg.conv_impl not in _lifting.CONV_IMPLS:
+        raise ValueError(f"conv_impl must be one of {_lifting.CONV_IMPLS}, got {cfg.conv_impl!r}")
     if cfg.kernel_size < 2:
         raise ValueError(f"kernel_size must be >= 2, got {cfg.kernel_size}")
     if cfg.lifting_depth is not None and cfg.lifting_depth < 1:
@@ -121,6 +124,7 @@ class WaveletConfig:
     splitter: Kind = "attention"
     converter: Kind = "conv"
     fuser: FuserKind = "cross"
+    conv_impl: ConvImpl = "conv"
 
     def __post_init__(self) -> None:
         for name in ("out_dim", "block_size", "n_levels", "n_embd", "n_head"):
@@ -185,6 +189,7 @@ class DPWaveletConfig:
     splitter: Kind = "attention"
     converter: Kind = "conv"
     fuser: FuserKind = "mean"
+    conv_impl: ConvImpl = "conv"
 
     def __post_init__(self) -> None:
         for name in ("action_dim", "obs_dim", "horizon", "n_obs_steps", "n_layer", "n_head"):
@@ -269,6 +274,7 @@ class _Stream(nn.Module):
     kernel_size: int
     attn_pdrop: float
     resid_pdrop: float
+    conv_impl: str = "conv"
 
     @nn.compact
     def __call__(self, x, memory=None, mask=None, mem_mask=None, *, deterministic: bool = True):
@@ -279,7 +285,8 @@ class _Stream(nn.Module):
                 x, deterministic=deterministic)
         if self.kind == "conv":
             return ConvBlock(self.n_embd, self.kernel_size, 1, True, skip=True,
-                             pdrop=self.resid_pdrop, name="conv")(x, deterministic=deterministic)
+                             pdrop=self.resid_pdrop, conv_impl=self.conv_impl,
+                             name="conv")(x, deterministic=deterministic)
         if memory is not None:
             return DecoderLayer(self.n_embd, self.n_head, self.attn_pdrop, name="decoder")(
                 x, memory, mask, mem_mask, deterministic=deterministic
@@ -297,9 +304,11 @@ class _PU(nn.Module):
     dilation: int
     causal: bool
     pdrop: float
+    conv_impl: str = "conv"
 
     def setup(self) -> None:
-        args = (self.n_embd, self.depth, self.kernel_size, self.dilation, self.causal, self.pdrop)
+        args = (self.n_embd, self.depth, self.kernel_size, self.dilation, self.causal, self.pdrop,
+                self.conv_impl)
         self.P = LiftingStack(*args)
         self.U = LiftingStack(*args)
 
@@ -336,6 +345,7 @@ class WaveletCore(nn.Module):
     fuser: str = "cross"
     attn_pdrop: float = 0.1
     resid_pdrop: float = 0.1
+    conv_impl: str = "conv"
 
     def _depth(self, dil: int) -> int:
         if self.lifting_depth is not None:
@@ -356,14 +366,15 @@ class WaveletCore(nn.Module):
         n_levels = len(self.dilations)
         det = deterministic
         stream = dict(n_embd=self.n_embd, n_head=self.n_head, kernel_size=self.kernel_size,
-                      attn_pdrop=self.attn_pdrop, resid_pdrop=self.resid_pdrop)
+                      attn_pdrop=self.attn_pdrop, resid_pdrop=self.resid_pdrop,
+                      conv_impl=self.conv_impl)
         if memory is None:
             mask = causal_mask(x.shape[1])  # BeT blocks are always causal
         fixed = None if self.lifting == "learned" else _lifting.fixed_level(self.lifting)
 
         def pu(prefix: str, lvl: int) -> _PU:
             return _PU(self.n_embd, self._depth(self.dilations[lvl]), self.kernel_size,
-                       self.dilations[lvl], self.causal, self.resid_pdrop,
+                       self.dilations[lvl], self.causal, self.resid_pdrop, self.conv_impl,
                        name=f"{prefix}_{lvl}")
 
         # Analysis, fine -> coarse.
@@ -443,7 +454,7 @@ class WaveletNet(nn.Module):
         h, aux = WaveletCore(
             cfg.n_embd, cfg.n_head, cfg.dilations(), cfg.block_size, cfg.kernel_size,
             cfg.lifting_depth, cfg.causal, cfg.lifting, cfg.splitter, cfg.converter, cfg.fuser,
-            cfg.attn_pdrop, cfg.resid_pdrop, name="core",
+            cfg.attn_pdrop, cfg.resid_pdrop, cfg.conv_impl, name="core",
         )(h, deterministic=deterministic)
         out = dense(cfg.out_dim, use_bias=False, name="head")(layer_norm("ln_f")(h))
         return out, aux
@@ -477,7 +488,7 @@ class DPWavelet(nn.Module):
         h, aux = WaveletCore(
             cfg.n_emb, cfg.n_head, cfg.dilations(), cfg.horizon, cfg.kernel_size,
             cfg.lifting_depth, cfg.causal, cfg.lifting, cfg.splitter, cfg.converter, cfg.fuser,
-            cfg.p_drop_attn, cfg.p_drop_attn, name="core",
+            cfg.p_drop_attn, cfg.p_drop_attn, cfg.conv_impl, name="core",
         )(x, memory, mask, mem_mask, deterministic=deterministic)
         out = dense(cfg.action_dim, name="head")(layer_norm("ln_f")(h))
         return out, aux
