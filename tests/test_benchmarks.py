@@ -1,5 +1,6 @@
 """Benchmark scripts: flags parse, a tiny lifting run writes a table and JSON, tables render."""
 
+import dataclasses
 import json
 
 import pytest
@@ -36,5 +37,17 @@ def test_train_table_reports_ratio_to_baseline():
          "ms_per_step": 4.0, "samples_per_s": 16000.0},
     ]}
     md = bench_train.to_markdown(result)
-    assert "| BeT kitchen | WaveletNet | 3.00 | 64 | 4.00 | 16000 | 0.25x |" in md
+    assert "| BeT kitchen | WaveletNet | 3.00 | 64 x 1 | 4.00 | 16000 | 0.25x |" in md
     assert "baseline" in md
+    result["rows"][1].update(conv_impl="matmul", seeds=3, samples_per_s=48000.0)
+    md = bench_train.to_markdown(result)
+    assert "| BeT kitchen | WaveletNet [matmul conv] | 3.00 | 64 x 3 | 4.00 | 48000 | 0.75x |" in md
+
+
+def test_with_conv_impl_touches_only_wavelet_trunks():
+    from wpjax.algos import bet, diffusion
+
+    assert bench_train.with_conv_impl(bet.quick(), "matmul") == bet.quick()  # MinGPT: no convs
+    cfg = bench_train.with_conv_impl(diffusion.quick_wavelet(), "matmul")
+    assert cfg.trunk.conv_impl == "matmul"
+    assert cfg == dataclasses.replace(diffusion.quick_wavelet(), trunk=cfg.trunk)

@@ -194,6 +194,34 @@ def test_causal_conv1d_against_numpy():
     np.testing.assert_allclose(y, ref, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("causal", [True, False])
+@pytest.mark.parametrize("k, dilation, t", [(3, 1, 10), (3, 2, 10), (2, 8, 5), (4, 3, 16)])
+def test_causal_conv1d_matmul_equals_conv(causal, k, dilation, t):
+    """The matmul form is the same function as the convolution (spans longer than T too),
+    with the same gradients, and stays equal under vmap over kernels (seeds)."""
+    x = jnp.asarray(RNG.normal(size=(3, 2, t, 4)), jnp.float32)
+    w = jnp.asarray(RNG.normal(size=(3, k, 4, 5)), jnp.float32)
+
+    def f(impl):
+        return lambda w_, x_: lifting.causal_conv1d(x_, w_, dilation=dilation, causal=causal,
+                                                    impl=impl)
+
+    a, b = f("conv")(w[0], x[0]), f("matmul")(w[0], x[0])
+    assert a.shape == b.shape == (2, t, 5)
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+    va, vb = jax.vmap(f("conv"))(w, x), jax.vmap(f("matmul"))(w, x)
+    np.testing.assert_allclose(vb, va, rtol=1e-5, atol=1e-5)
+    ga = jax.grad(lambda w_, x_: (f("conv")(w_, x_) ** 2).sum(), argnums=(0, 1))(w[1], x[1])
+    gb = jax.grad(lambda w_, x_: (f("matmul")(w_, x_) ** 2).sum(), argnums=(0, 1))(w[1], x[1])
+    for u, v in zip(ga, gb):
+        np.testing.assert_allclose(v, u, rtol=1e-4, atol=1e-4)
+
+
+def test_causal_conv1d_rejects_unknown_impl():
+    with pytest.raises(ValueError, match="impl"):
+        lifting.causal_conv1d(jnp.ones((4, 2)), jnp.ones((3, 2, 2)), impl="fft")
+
+
 # ------------------------------------------------------------------ transforms compose
 
 

@@ -324,6 +324,30 @@ def test_dropout_active_only_when_not_deterministic():
     np.testing.assert_array_equal(r1, r1b)
 
 
+@pytest.mark.parametrize("kind", ["wavelet", "dp"])
+def test_conv_impls_give_the_same_network(kind):
+    """conv_impl changes how the dilated convs run, not the parameters or the function."""
+    if kind == "wavelet":
+        cfgs = [_tiny_wavelet(n_levels=2, conv_impl=i) for i in ("conv", "matmul")]
+        nets = [WaveletNet(c) for c in cfgs]
+        args = (jnp.asarray(np.random.default_rng(0).normal(size=(2, 8, IN_DIM)), jnp.float32),)
+    else:
+        cfgs = [_tiny_dp(conv_impl=i) for i in ("conv", "matmul")]
+        nets = [DPWavelet(c) for c in cfgs]
+        rng = np.random.default_rng(0)
+        args = (jnp.asarray(rng.normal(size=(2, cfgs[0].horizon, ACT_DIM)), jnp.float32),
+                jnp.array([3, 40]), jnp.asarray(rng.normal(size=(2, 2, OBS_DIM)), jnp.float32))
+    params = nets[0].init(KEY, *args)
+    assert jax.tree.structure(params) == jax.tree.structure(nets[1].init(KEY, *args))
+    a, aux_a = nets[0].apply(params, *args)
+    b, aux_b = nets[1].apply(params, *args)
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+    for u, v in zip(aux_a.details, aux_b.details):
+        np.testing.assert_allclose(v, u, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="conv_impl"):
+        dataclasses.replace(cfgs[0], conv_impl="fft")
+
+
 def test_bad_inputs_raise_named_errors():
     cfg = _tiny_wavelet()
     model = WaveletNet(cfg)
