@@ -418,6 +418,7 @@ def fit(
 
     Resumes from the latest checkpoint in `run_dir` when `resume`. Stops early (checkpointing)
     when `max_seconds` of wall clock would be exceeded or at step `stop_at`; call again to go on.
+    `progress` shows a tqdm bar (also off when the environment sets WPJAX_NO_TQDM=1, for logs).
     """
     t_start = time.monotonic()
     if len(seeds) == 0:
@@ -453,7 +454,8 @@ def fit(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=config.steps, initial=step, desc=policy.name, dynamic_ncols=True)
+        bar = tqdm(total=config.steps, initial=step, desc=policy.name, dynamic_ncols=True,
+                   disable=os.environ.get("WPJAX_NO_TQDM") == "1")  # as experiments.common
 
     def checkpoint(step: int, states: TrainState) -> float:
         nonlocal best_val
