@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import time
 from pathlib import Path
 
 import jax
 
 from envs import pusht as P
 from experiments.bench_train import synthetic_dataset
-from experiments.common import report_benchmark, sampler_arg
+from experiments.common import benchmark_main, sampler_arg
 from wpjax.algos import diffusion
 from wpjax.evaluate import throughput
 
@@ -91,10 +90,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Run, print and (with --out) save the table."""
-    t0 = time.time()
-    args = parser().parse_args(argv)
-    result = run(args)
-    report_benchmark("bench_eval", to_markdown(result), result, args.out, t0=t0)
+    benchmark_main("bench_eval", parser, run, to_markdown, argv)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import report_benchmark
+from experiments.common import benchmark_main
 from wpjax import lifting
 
 # Datasheet HBM bandwidth (bytes/s) by jax device_kind substring.
@@ -155,10 +155,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Run, print and (with --out) save the table."""
-    t0 = time.time()
-    args = parser().parse_args(argv)
-    result = run(args)
-    report_benchmark("bench_lifting", to_markdown(result), result, args.out, t0=t0)
+    benchmark_main("bench_lifting", parser, run, to_markdown, argv)
 
 
 if __name__ == "__main__":

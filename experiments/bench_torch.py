@@ -546,7 +546,6 @@ def run_wpjax(args: argparse.Namespace, on_row: Callable[[dict], None] | None = 
     import jax
 
     from experiments import bench_train as bt
-    from wpjax.algos import bet, diffusion
 
     d = jax.devices()[0]
     jdev = f"{d.platform}:{getattr(d, 'device_kind', '')}"
@@ -555,10 +554,7 @@ def run_wpjax(args: argparse.Namespace, on_row: Callable[[dict], None] | None = 
 
     wanted = None if not args.only else {WPJAX_NAME.get(n, n) for n in args.only}
     rows = []
-    for group, name, pcfg, tcfg, od, ad in bt.cases(args.quick):
-        if wanted and name not in wanted:
-            continue
-        make = bet.make_policy if group.startswith("BeT") else diffusion.make_policy
+    for group, name, pcfg, tcfg, od, ad, make in bt.selected_cases(args.quick, wanted):
         for batch in _wpjax_batches(args, group):
             row = {"group": group, "name": name, "impl": "wpjax", "batch": batch,
                    "framework": f"jax {jax.__version__}"}

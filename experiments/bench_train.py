@@ -21,12 +21,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from experiments.common import report_benchmark
+from experiments.common import benchmark_main
 from wpjax import data as wdata
 from wpjax.algos import bet, diffusion
 from wpjax.algos.base import param_count
@@ -60,6 +61,17 @@ def cases(quick: bool) -> list[tuple[str, str, object, TrainConfig, int, int]]:
     out = [("BeT kitchen", n, c, bet_train, 30, 9) for n, c in bet_cfgs]
     out += [("DP Push-T", n, c, dp_train, 20, 2) for n, c in dp_cfgs]
     return out
+
+
+def selected_cases(quick: bool, only: Sequence[str] | None = None) -> Iterator[tuple]:
+    """`cases(quick)` restricted to the trunk names in `only` (all when None), each with the
+    policy factory of its group: (group, name, policy config, train config, obs_dim,
+    action_dim, make_policy)."""
+    for group, name, pcfg, tcfg, od, ad in cases(quick):
+        if only and name not in only:
+            continue
+        make = bet.make_policy if group.startswith("BeT") else diffusion.make_policy
+        yield group, name, pcfg, tcfg, od, ad, make
 
 
 def time_case(policy_cfg, train_cfg: TrainConfig, obs_dim: int, action_dim: int, *,
@@ -102,10 +114,7 @@ def with_conv_impl(policy_cfg, impl: str):
 def run(args: argparse.Namespace) -> dict:
     """Run every case; returns {"device": ..., "rows": [...]}."""
     rows = []
-    for group, name, pcfg, tcfg, od, ad in cases(args.quick):
-        if args.only and name not in args.only:
-            continue
-        make = bet.make_policy if group.startswith("BeT") else diffusion.make_policy
+    for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
         impls = args.conv_impl if hasattr(pcfg.trunk, "conv_impl") else [None]
         for impl in impls:
             cfg = pcfg if impl is None else with_conv_impl(pcfg, impl)
@@ -162,10 +171,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Run, print and (with --out) save the table."""
-    t0 = time.time()
-    args = parser().parse_args(argv)
-    result = run(args)
-    report_benchmark("bench_train", to_markdown(result), result, args.out, t0=t0)
+    benchmark_main("bench_train", parser, run, to_markdown, argv)
 
 
 if __name__ == "__main__":

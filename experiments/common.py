@@ -636,6 +636,22 @@ def markdown_kv(d: Mapping[str, Any]) -> str:
     return buf.getvalue()
 
 
+def benchmark_main(
+    name: str,
+    parser: Callable[[], argparse.ArgumentParser],
+    run: Callable[[argparse.Namespace], Any],
+    to_markdown: Callable[[Any], str],
+    argv: Sequence[str] | None = None,
+) -> Any:
+    """The `main` of a benchmark script: parse flags, run, then `report_benchmark` the table
+    (printed; with `--out`, also saved as `<name>.md` / `<name>.json`). Returns the result."""
+    t0 = time.time()
+    args = parser().parse_args(argv)
+    result = run(args)
+    report_benchmark(name, to_markdown(result), result, args.out, t0=t0)
+    return result
+
+
 def report_benchmark(
     name: str, table: str, result: Any, out: str | os.PathLike | None, *, t0: float | None = None
 ) -> None:

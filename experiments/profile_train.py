@@ -34,9 +34,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from experiments.bench_train import cases, synthetic_dataset
-from experiments.common import report_benchmark
-from wpjax.algos import bet, diffusion
+from experiments.bench_train import selected_cases, synthetic_dataset
+from experiments.common import benchmark_main
 from wpjax.train import make_train
 
 _INSTR = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name="([^"]*)"')
@@ -150,10 +149,7 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
 def run(args: argparse.Namespace) -> dict:
     """Profile every selected case; returns {"device", "rows"}."""
     rows = []
-    for group, name, pcfg, tcfg, od, ad in cases(args.quick):
-        if args.only and name not in args.only:
-            continue
-        make = bet.make_policy if group.startswith("BeT") else diffusion.make_policy
+    for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
         tdir = str(Path(args.trace_dir) / name) if args.trace_dir else None
         r = profile_case(pcfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
                          depth=args.depth, trace_dir=tdir)
@@ -201,10 +197,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Run, print and (with --out) save the tables."""
-    t0 = time.time()
-    args = parser().parse_args(argv)
-    result = run(args)
-    report_benchmark("profile_train", to_markdown(result), result, args.out, t0=t0)
+    benchmark_main("profile_train", parser, run, to_markdown, argv)
 
 
 if __name__ == "__main__":
