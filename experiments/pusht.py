@@ -13,7 +13,9 @@ clip(coverage / 0.95, 0, 1)) and the success rate (coverage > 0.95 at some step)
 starts and on the 50 starts of the original evaluation protocol (the states DP's PushTEnv draws
 for its test seeds 100000..100049, set with the original's legacy reset). Tables, JSON/CSV,
 training curves, a coverage histogram and rollout strips/GIFs land in the run directory that
-is printed last.
+is printed last. Each finished method also leaves `<method>/eval.npz` (a few hundred KB): with
+`--resume` a method whose eval.npz matches the settings is neither trained nor evaluated again,
+so copying those files (without the large checkpoints) is enough to continue a run elsewhere.
 """
 
 from __future__ import annotations
@@ -203,6 +205,30 @@ def evaluate_method(
     }
 
 
+EVAL_ARRAYS = ("score", "success", "protocol_score", "protocol_success", "max_coverage",
+               "states", "eval_seconds")
+
+
+def save_eval(path: Path, res: dict[str, Any], **meta: Any) -> Path:
+    """Write one method's evaluation (`evaluate_method`'s arrays) with the settings in `meta`
+    (n_envs, seeds, sampler, steps) as `<method>/eval.npz`: a small file that lets
+    `--resume` skip both training and evaluation, also on another machine that has only it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **{k: np.asarray(res[k]) for k in EVAL_ARRAYS},
+             **{f"meta_{k}": np.asarray(v) for k, v in meta.items()})
+    return path
+
+
+def load_eval(path: Path, **meta: Any) -> dict[str, Any] | None:
+    """`save_eval`'s arrays when `path` exists and was written with the same `meta`, else None."""
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        same = all(f"meta_{k}" in z and np.array_equal(z[f"meta_{k}"], np.asarray(v))
+                   for k, v in meta.items())
+        return {k: z[k] for k in EVAL_ARRAYS} if same else None
+
+
 def draw_pusht(ax: Any, state5: np.ndarray) -> None:
     """Draw one Push-T frame (goal T in green, block T in grey, agent disc) from a 5-d state."""
     from matplotlib.patches import Circle, Polygon
@@ -274,10 +300,18 @@ def run(args: argparse.Namespace) -> Path:
         cfg = preset.policy_config(method)
         policy = diffusion.make_policy(cfg)
         mdir = run_dir / method
+        curves[METHOD_NAMES[method]] = mdir / "metrics.jsonl"
+        meta = dict(n_envs=n_envs, seeds=seeds, steps=preset.train.steps,
+                    sampler=f"{preset.eval_sampler}-{preset.eval_steps}")
+        res = load_eval(mdir / "eval.npz", **meta) if args.resume else None
+        if res is not None:
+            print(f"{METHOD_NAMES[method]}: evaluated before, reusing {mdir / 'eval.npz'}",
+                  flush=True)
+            results[method] = res
+            continue
         fr = fit(policy, preset.train, dataset, seeds=seeds, run_dir=mdir, resume=args.resume,
                  max_seconds=None if args.max_seconds is None
                  else args.max_seconds - (time.time() - t0))
-        curves[METHOD_NAMES[method]] = mdir / "metrics.jsonl"
         if not fr.finished:
             common.save_json(run_dir / "status.json", {"finished": False, "method": method,
                                                         "step": fr.step})
@@ -292,6 +326,7 @@ def run(args: argparse.Namespace) -> Path:
         res = evaluate_method(env, _eval_policy(cfg, preset), params, preset, n_envs=n_envs,
                               key=jax.random.PRNGKey(args.eval_seed))
         res["eval_seconds"] = time.time() - t_eval
+        save_eval(mdir / "eval.npz", res, **meta)
         results[method] = res
         print(f"  score {res['score'].mean():.3f}  success {res['success'].mean():.3f}  "
               f"(protocol: {res['protocol_score'].mean():.3f} / "

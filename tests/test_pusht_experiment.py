@@ -45,6 +45,24 @@ def test_tiny_run_writes_tables_plots_and_parses(tmp_path):
     assert json.loads((out / "status.json").read_text())["finished"] is True
     assert "| DP-Transformer |" in (out / "results.md").read_text()
 
+    # --resume with only eval.npz left (checkpoints gone, as on another machine): no training,
+    # no evaluation, the same table.
+    import shutil
+
+    for p in (out / "dp_t").iterdir():
+        if p.name != "eval.npz":
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(data),
+              "--out", str(out), "--resume"])
+    assert not (out / "dp_t" / "metrics.jsonl").exists()  # fit() never ran
+    again = json.loads((out / "results_per_seed.json").read_text())["per_seed"]["dp_t"]
+    assert again["score"] == per_seed["per_seed"]["dp_t"]["score"]
+    # other settings (here: more steps) do not reuse it
+    assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=5,
+                         sampler="ddim-2") is None
+    assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=4,
+                         sampler="ddim-2") is not None
+
 
 def test_protocol_starts_are_the_original_seeds():
     starts = np.asarray(exp.protocol_starts(3))
