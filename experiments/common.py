@@ -56,6 +56,39 @@ def parent_parser(
     return p
 
 
+def add_demo_flags(
+    p: argparse.ArgumentParser, *, demos: str, default_data: str, n_demos_help: str,
+    eval_seed_help: str, steps_help: str,
+) -> None:
+    """Add the flags of an experiment that trains on demos (Push-T, kitchen) to `p`: the
+    `run|collect` command, --data, --n-demos, --data-seed, --eval-seed, --steps and
+    --max-seconds. `demos` names them in the help ("expert", "scripted")."""
+    p.add_argument("command", nargs="?", choices=["run", "collect"], default="run",
+                   help="run (default): collect-if-missing, train, evaluate, report; "
+                        f"collect: only write the {demos} demos to --data")
+    p.add_argument("--data", type=Path, default=None,
+                   help=f"demo .npz to train on (collected there if missing; default "
+                        f"{default_data})")
+    p.add_argument("--n-demos", type=int, default=None, dest="n_demos", help=n_demos_help)
+    p.add_argument("--data-seed", type=int, default=0, help=f"seed of the {demos} demos")
+    p.add_argument("--eval-seed", type=int, default=0, help=eval_seed_help)
+    p.add_argument("--steps", type=int, default=None, help=steps_help)
+    p.add_argument("--max-seconds", type=float, default=None, dest="max_seconds",
+                   help="wall-clock budget: checkpoint and stop before it (continue with "
+                        "--resume --out DIR)")
+
+
+def collect_command(data: Path | None, default_name: str, write: Callable[[Path], Any]) -> Path:
+    """The `collect` command: `write(path)` the demos to --data (or `default_name` in the
+    working directory), refusing to overwrite an existing file."""
+    path = Path(data) if data else Path(default_name)
+    if path.exists():
+        raise SystemExit(f"{path} exists; choose another --data")
+    write(path)
+    print(f"wrote {path}")
+    return path
+
+
 def _csv_list(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 

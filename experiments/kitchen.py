@@ -579,26 +579,16 @@ def parser() -> argparse.ArgumentParser:
                + f"; default {','.join(MAIN_METHODS)}, --ablation adds "
                + ",".join(ABLATION_METHODS),
     )
-    p.add_argument("command", nargs="?", choices=["run", "collect"], default="run",
-                   help="run (default): collect-if-missing, train, evaluate, report; "
-                        "collect: only write the scripted demos to --data")
+    common.add_demo_flags(
+        p, demos="scripted", default_data=f"runs/kitchen/demos/expert-{EXPERT_TAG}-<n>-seed<k>.npz",
+        n_demos_help="scripted demos to collect/use (default: the preset's; the first n "
+                     "episodes of --data)",
+        eval_seed_help="seed of the evaluation resets and policy sampling",
+        steps_help="training steps of every method (default: the preset's; paper: epochs)",
+    )
     p.add_argument("--ablation", action="store_true",
                    help="also run Tables 5/6: Wavelet-BeT with non-causal convs, fixed Haar and "
                         "fixed DB2 lifting (adds wavelet_bet as their reference row)")
-    p.add_argument("--data", type=Path, default=None,
-                   help="demo .npz to train on (collected there if missing; default "
-                        f"runs/kitchen/demos/expert-{EXPERT_TAG}-<n>-seed<k>.npz)")
-    p.add_argument("--n-demos", type=int, default=None, dest="n_demos",
-                   help="scripted demos to collect/use (default: the preset's; the first n "
-                        "episodes of --data)")
-    p.add_argument("--data-seed", type=int, default=0, help="seed of the scripted demos")
-    p.add_argument("--eval-seed", type=int, default=0,
-                   help="seed of the evaluation resets and policy sampling")
-    p.add_argument("--steps", type=int, default=None,
-                   help="training steps of every method (default: the preset's; paper: epochs)")
-    p.add_argument("--max-seconds", type=float, default=None, dest="max_seconds",
-                   help="wall-clock budget: checkpoint and stop before it (continue with "
-                        "--resume --out DIR)")
     return p
 
 
@@ -607,11 +597,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     if args.command == "collect":
         preset = _preset(args)
-        path = args.data or Path(f"kitchen_expert_{preset.n_demos}.npz")
-        if path.exists():
-            raise SystemExit(f"{path} exists; choose another --data")
-        load_or_collect(path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch)
-        print(f"wrote {path}")
+        common.collect_command(
+            args.data, f"kitchen_expert_{preset.n_demos}.npz", lambda path: load_or_collect(
+                path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
         return
     run(args)
 

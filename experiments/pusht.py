@@ -389,26 +389,17 @@ def parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         parents=[common.parent_parser(default_preset="quick", presets=list(PRESETS))],
     )
-    p.add_argument("command", nargs="?", choices=["run", "collect"], default="run",
-                   help="run (default): collect-if-missing, train, evaluate, report; "
-                        "collect: only write the expert demos to --data")
-    p.add_argument("--data", type=Path, default=None,
-                   help="demo .npz to train on (collected there if missing; default "
-                        "runs/pusht/demos/expert-<n>-seed<k>.npz)")
+    common.add_demo_flags(
+        p, demos="expert", default_data="runs/pusht/demos/expert-<n>-seed<k>.npz",
+        n_demos_help="expert demos to collect/use (default: the preset's)",
+        eval_seed_help="seed of the evaluation starts",
+        steps_help="training steps (default: the preset's)",
+    )
     p.add_argument("--zarr", type=Path, default=None,
                    help="train on Diffusion Policy's pusht_cchi_v7_replay.zarr instead")
-    p.add_argument("--n-demos", type=int, default=None, dest="n_demos",
-                   help="expert demos to collect/use (default: the preset's)")
-    p.add_argument("--data-seed", type=int, default=0, help="seed of the expert demos")
-    p.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation starts")
-    p.add_argument("--steps", type=int, default=None,
-                   help="training steps (default: the preset's)")
     p.add_argument("--eval-sampler", type=common.sampler_arg, default=None, dest="eval_sampler",
                    help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
                         "paper: ddpm-100, DP's)")
-    p.add_argument("--max-seconds", type=float, default=None, dest="max_seconds",
-                   help="wall-clock budget: checkpoint and stop before it (continue with "
-                        "--resume --out DIR)")
     return p
 
 
@@ -418,11 +409,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "collect":
         preset = PRESETS[args.preset]()
         n = args.n_demos or preset.n_demos
-        path = args.data or Path(f"pusht_expert_{n}.npz")
-        if path.exists():
-            raise SystemExit(f"{path} exists; choose another --data")
-        load_or_collect(path, n, seed=args.data_seed, batch=preset.expert_batch)
-        print(f"wrote {path}")
+        common.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
+            path, n, seed=args.data_seed, batch=preset.expert_batch))
         return
     run(args)
 

@@ -98,3 +98,27 @@ def test_parser_and_run_info():
     row = common.benchmark_row("pusht quick", "0.5", info)
     assert row.startswith("| pusht quick | 0.5 |") and row.count("|") == 7
     assert common.save_json  # smoke
+
+
+def test_collect_command_writes_once_and_refuses_to_overwrite(tmp_path, capsys):
+    written = []
+    path = common.collect_command(tmp_path / "demos.npz", "unused.npz",
+                                  lambda p: (written.append(p), p.write_bytes(b"x")))
+    assert written == [tmp_path / "demos.npz"] and path.read_bytes() == b"x"
+    assert "wrote" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="exists; choose another --data"):
+        common.collect_command(path, "unused.npz", lambda p: written.append(p))
+    assert len(written) == 1
+
+
+def test_demo_flags_parse_with_defaults():
+    import argparse
+
+    p = argparse.ArgumentParser()
+    common.add_demo_flags(p, demos="expert", default_data="d.npz", n_demos_help="n",
+                          eval_seed_help="e", steps_help="s")
+    a = p.parse_args([])
+    assert (a.command, a.data, a.n_demos, a.data_seed, a.eval_seed, a.steps, a.max_seconds) == (
+        "run", None, None, 0, 0, None, None)
+    a = p.parse_args(["collect", "--data", "x.npz", "--max-seconds", "5"])
+    assert a.command == "collect" and str(a.data) == "x.npz" and a.max_seconds == 5.0
