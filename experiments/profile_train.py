@@ -115,9 +115,7 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
     # re-read through lower().compile(), a second cache hit.
     states, m = trainer.train_chunks(states, chunk)
     jax.block_until_ready(m)
-    jitted = trainer._cache["chunk"]
-    names = op_names(jitted.lower(states, trainer._device_arrays("train"), chunk)
-                     .compile().as_text())
+    names = op_names(trainer.lower_train_chunks(states, chunk).compile().as_text())
     tdir = trace_dir or tempfile.mkdtemp(prefix="wpjax-profile-")
     with jax.profiler.trace(tdir):
         t0 = time.perf_counter()

@@ -281,15 +281,22 @@ class Trainer:
         states = [self.init_state(k) for k in keys]
         return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
 
-    def train_chunks(self, states: TrainState, n_steps: int) -> tuple[TrainState, dict]:
-        """jit(vmap(train_chunk)) over seeds: metrics (S, n_steps)."""
-        fn = _jit_cache(
+    def _chunks_fn(self):
+        return _jit_cache(
             self, "chunk",
             lambda: jax.jit(jax.vmap(self.train_chunk_with, in_axes=(0, None, None)),
                             static_argnums=2,
                             donate_argnums=() if jax.default_backend() == "cpu" else 0),
         )
-        return fn(states, self._device_arrays("train"), n_steps)
+
+    def train_chunks(self, states: TrainState, n_steps: int) -> tuple[TrainState, dict]:
+        """jit(vmap(train_chunk)) over seeds: metrics (S, n_steps)."""
+        return self._chunks_fn()(states, self._device_arrays("train"), n_steps)
+
+    def lower_train_chunks(self, states: TrainState, n_steps: int) -> jax.stages.Lowered:
+        """`train_chunks`' own jitted program lowered for `states` (e.g. `.compile().as_text()`
+        gives the optimised HLO that runs; with a persistent compilation cache, a cache hit)."""
+        return self._chunks_fn().lower(states, self._device_arrays("train"), n_steps)
 
     def val_losses(self, states: TrainState) -> jax.Array:
         """Validation loss per seed (S,) on the val split (train split when there is none)."""
