@@ -1,12 +1,7 @@
 """Experiment CLIs (one module per benchmark) and their shared plumbing (`experiments.common`).
 
-Importing this package turns off XLA's CPU fusion emitters unless XLA_FLAGS already says
-otherwise (where the installed jaxlib knows the flag; see `experiments.xla_flags`): measured
-here, MJX Push-T steps 1.1x (64 worlds) to 3.2x (512 worlds) faster on CPU without them
-(docs/pusht.md, REFERENCE.md section 12). The flag only touches the CPU backend and must be
-set before JAX starts, hence here.
+No process-wide XLA flags are set here. `--xla_cpu_use_fusion_emitters=false`, which this
+package used to set for MJX on CPU, made every training program compile 3-6x slower; env
+programs now get that option alone through `wpjax.xla.env_jit` (BENCHMARKS.md, "CPU: XLA's
+fusion emitters").
 """
-
-from experiments.xla_flags import apply_cpu_flags
-
-apply_cpu_flags()

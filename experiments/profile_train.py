@@ -34,7 +34,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from experiments.bench_train import selected_cases, synthetic_dataset
+from experiments.bench_train import selected_cases, synthetic_dataset, with_conv_impl
 from experiments.common import benchmark_main
 from wpjax.train import make_train
 
@@ -149,9 +149,12 @@ def run(args: argparse.Namespace) -> dict:
     rows = []
     for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
         tdir = str(Path(args.trace_dir) / name) if args.trace_dir else None
+        if args.conv_impl is not None:
+            pcfg = with_conv_impl(pcfg, args.conv_impl)
         r = profile_case(pcfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
                          depth=args.depth, trace_dir=tdir)
-        r.update(group=group, name=name)
+        r.update(group=group, name=name,
+                 conv_impl=getattr(pcfg.trunk, "conv_impl", None))
         rows.append(r)
         print(f"{group:12s} {name:11s} step {r['step_ms']:.2f} ms, kernels "
               f"{r['kernel_ms_per_step']:.2f} ms ({r['kernels_per_step']:.0f} per step)",
@@ -165,7 +168,8 @@ def to_markdown(result: dict, top: int = 12) -> str:
     lines = [f"Device {result['device']}", ""]
     for r in result["rows"]:
         tot = max(r["kernel_ms_per_step"], 1e-12)
-        lines += [f"### {r['group']} / {r['name']} (batch {r['batch']})", "",
+        impl = f" [{r['conv_impl']} conv]" if r.get("conv_impl") else ""
+        lines += [f"### {r['group']} / {r['name']}{impl} (batch {r['batch']})", "",
                   f"step {r['step_ms']:.2f} ms wall; kernels {r['kernel_ms_per_step']:.2f} ms "
                   f"summed, {r['kernels_per_step']:.0f} kernels per step; "
                   f"{r['unmapped_ms_per_step']:.3f} ms without name metadata", ""]
@@ -185,6 +189,8 @@ def parser() -> argparse.ArgumentParser:
                    help="optimiser steps in the traced chunk (bench_train's default, 20)")
     p.add_argument("--only", nargs="+", default=None,
                    help="subset of trunks: MinGPT WaveletNet DP-T DP-Wavelet")
+    p.add_argument("--conv-impl", choices=["conv", "matmul"], default=None, dest="conv_impl",
+                   help="dilated-conv implementation of the wavelet trunks (default: the presets')")
     p.add_argument("--depth", type=int, default=3,
                    help="module names kept in the by-module table (default 3)")
     p.add_argument("--trace-dir", default=None,

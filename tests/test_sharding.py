@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from experiments import sweep
-from experiments.xla_flags import cpu_fusion_flag
 from wpjax import sharding
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,7 +105,7 @@ SCRIPT = textwrap.dedent(
 def test_sharded_equals_unsharded_on_4_cpu_devices():
     env = dict(os.environ)
     env["JAX_PLATFORMS"] = "cpu"
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=4 {cpu_fusion_flag()}".strip()
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     res = subprocess.run(
         [sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
@@ -186,7 +185,7 @@ def test_sweep_cli_toy_and_sharded_equals_unsharded(tmp_path):
             assert abs(a[k] - b[k]) < 1e-5 * max(1.0, abs(a[k])), (k, a, b)
     env = dict(os.environ)
     env["JAX_PLATFORMS"] = "cpu"
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=4 {cpu_fusion_flag()}".strip()
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env["WPJAX_NO_TQDM"] = "1"
     res = subprocess.run(

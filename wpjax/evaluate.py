@@ -28,6 +28,8 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from wpjax.xla import env_jit
+
 PyTree = Any
 
 
@@ -309,7 +311,7 @@ def make_rollout(
     )
     run = _rollout_fn(env, policy, cfg, record_fn or _default_record, mesh, env_axis)
     if n_seeds is None:
-        return jax.jit(run)
+        return env_jit(run)
     if n_seeds < 1:
         raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
     spmd = seed_axis if mesh is not None else None
@@ -327,7 +329,7 @@ def make_rollout(
             params_stacked, keys, init_state
         )
 
-    return jax.jit(run_seeds)
+    return env_jit(run_seeds)
 
 
 _CACHE: dict[tuple, tuple[Any, Any, Callable[..., Records]]] = {}
@@ -477,7 +479,7 @@ def throughput(
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
     action_size = int(env.action_size)
 
-    @jax.jit
+    @env_jit
     def bare_env(k):
         s = v_reset(jax.random.split(k, n_envs))
         a = jnp.zeros((n_envs, action_size), jnp.float32)
