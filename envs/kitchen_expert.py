@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import kitchen as K
+from wpjax.xla import env_jit
 
 N_PLAN: int = 4
 # phases of the state machine
@@ -314,7 +315,7 @@ def rollout(
 def _runner(env_config: K.KitchenConfig, config: ExpertConfig):
     """Cached jit(vmap(rollout)) over (B,2) keys and (B,4) plans, with its env."""
     env = K.KitchenEnv(env_config)
-    run = jax.jit(jax.vmap(lambda k, p: rollout(env, config, key=k, plan=p)))
+    run = env_jit(jax.vmap(lambda k, p: rollout(env, config, key=k, plan=p)))
     return env, run
 
 

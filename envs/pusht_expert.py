@@ -28,6 +28,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from envs import pusht as P
+from wpjax.xla import env_jit
 
 PRIM_STEPS = 22
 _APPROACH_A, _APPROACH_B, _SETTLE, _PUSH_MOVE, _PUSH_HOLD = 11, 3, 2, 4, 2
@@ -222,7 +223,7 @@ def _runner(env: P.PushT, with_starts: bool):
             f = jax.vmap(lambda key, s5: rollout(env, key=key, state5=s5))
         else:
             f = jax.vmap(lambda key: rollout(env, key=key))
-        _RUNNERS[k] = (env, jax.jit(f))
+        _RUNNERS[k] = (env, env_jit(f))
     return _RUNNERS[k][1]
 
 
