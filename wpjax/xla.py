@@ -10,6 +10,7 @@ option (and rejects unknown ones).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from importlib import metadata
 from typing import Any
@@ -34,9 +35,31 @@ def env_compiler_options() -> dict[str, Any] | None:
     return dict(ENV_CPU_OPTIONS)
 
 
+def _top_level() -> bool:
+    """True outside any JAX trace (where `compiler_options` may be passed to a jit)."""
+    try:  # private, but present on every jaxlib that takes the option (< 0.11)
+        from jax._src.core import trace_state_clean
+    except ImportError:
+        return False
+    return bool(trace_state_clean())
+
+
 def env_jit(fun: Callable, **jit_kwargs: Any) -> Callable:
-    """`jax.jit(fun, **jit_kwargs)` with `env_compiler_options()` (for env-dominated programs)."""
+    """`jax.jit(fun, **jit_kwargs)` with `env_compiler_options()` (for env-dominated programs).
+
+    JAX accepts `compiler_options` on top-level jits only, so a call made inside another trace
+    (e.g. a sweep that jits or vmaps around the rollout) goes to the plain jit, and compiles
+    with the options of the program it lands in.
+    """
     options = env_compiler_options()
-    if options is not None:
-        jit_kwargs["compiler_options"] = {**options, **jit_kwargs.get("compiler_options", {})}
-    return jax.jit(fun, **jit_kwargs)
+    plain = jax.jit(fun, **jit_kwargs)
+    if options is None:
+        return plain
+    merged = {**options, **jit_kwargs.get("compiler_options", {})}
+    top = jax.jit(fun, **{**jit_kwargs, "compiler_options": merged})
+
+    @functools.wraps(fun)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        return (top if _top_level() else plain)(*args, **kwargs)
+
+    return call
