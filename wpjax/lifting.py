@@ -124,6 +124,10 @@ class LiftingScheme:
     orthogonal: bool
     phase: int = 0  # e[n] = x[2n - phase]: 1 aligns db2 with pywt's filter phase
 
+    def __post_init__(self) -> None:
+        if self.phase not in (0, 1):
+            raise ValueError(f"phase must be 0 or 1, got {self.phase!r}")
+
     @property
     def lookahead(self) -> int:
         """Blocks of future input a coefficient depends on (0 = already causal)."""
@@ -187,12 +191,10 @@ def _scheme(wavelet: str) -> LiftingScheme:
     return WAVELETS[wavelet]
 
 
-def _shift(y: jax.Array, k: int, circular: bool) -> jax.Array:
-    """`out[n] = y[n + k]` along axis -2, circular or zero outside the array."""
+def _shift(y: jax.Array, k: int) -> jax.Array:
+    """`out[n] = y[n + k]` along axis -2, zero outside the array."""
     if k == 0:
         return y
-    if circular:
-        return jnp.roll(y, -k, axis=-2)
     n = y.shape[-2]
     if abs(k) >= n:
         return jnp.zeros_like(y)
@@ -200,19 +202,6 @@ def _shift(y: jax.Array, k: int, circular: bool) -> jax.Array:
     if k > 0:
         return jnp.concatenate([y[..., k:, :], zeros], axis=-2)
     return jnp.concatenate([zeros, y[..., :k, :]], axis=-2)
-
-
-def _lift(e: jax.Array, o: jax.Array, scheme: LiftingScheme, circular: bool, inverse: bool):
-    steps = reversed(scheme.steps) if inverse else scheme.steps
-    sign = -1.0 if inverse else 1.0
-    for target, taps in steps:
-        src = e if target == "o" else o
-        delta = sum(c * _shift(src, k, circular) for k, c in taps)
-        if target == "o":
-            o = o + sign * delta
-        else:
-            e = e + sign * delta
-    return e, o
 
 
 class Coeffs(NamedTuple):
@@ -265,21 +254,116 @@ def _check_classical(x: jax.Array, wavelet: str, levels: int, mode: str) -> Lift
     return scheme
 
 
+def _wrap(y: jax.Array, start: int, stop: int) -> jax.Array:
+    """``y[start:stop]`` along axis -2 with indices taken modulo its length (circular)."""
+    n = y.shape[-2]
+    pieces, i = [], start
+    while i < stop:
+        k = i % n
+        take = min(n - k, stop - i)
+        pieces.append(y[..., k : k + take, :])
+        i += take
+    return pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces, axis=-2)
+
+
+def _reach(scheme: LiftingScheme) -> int:
+    """Samples of circular margin (per stream and side) that all lifting steps together read."""
+    return sum(max(abs(k) for k, _ in taps) for _, taps in scheme.steps)
+
+
+def _lift_windows(
+    e: jax.Array,
+    o: jax.Array,
+    lo: int,
+    scheme: LiftingScheme,
+    inverse: bool,
+    zero_outside: int | None = None,
+) -> tuple[jax.Array, int, jax.Array, int]:
+    """Lifting steps on windows of the streams, by slicing alone (no shifts, no padding).
+
+    ``e[i]`` and ``o[i]`` hold stream index ``lo + i``. Each step keeps the part of its target
+    whose taps all fall inside the source window, so the windows shrink by the taps' reach and
+    every step is a fusible slice-multiply-add. ``zero_outside=L`` keeps every stream zero
+    outside ``[0, L)`` after each step (the causal mode's boundary). Returns
+    ``(e, lo_e, o, lo_o)``.
+    """
+    steps = reversed(scheme.steps) if inverse else scheme.steps
+    sign = -1.0 if inverse else 1.0
+    win = {"e": [e, lo], "o": [o, lo]}
+    for target, taps in steps:
+        (t, lo_t), (src, lo_s) = win[target], win["e" if target == "o" else "o"]
+        ks = [k for k, _ in taps]
+        new_lo = max(lo_t, lo_s - min(ks))
+        new_hi = min(lo_t + t.shape[-2], lo_s + src.shape[-2] - max(ks))
+        delta = sum(
+            c * src[..., new_lo + k - lo_s : new_hi + k - lo_s, :] for k, c in taps
+        )
+        new = t[..., new_lo - lo_t : new_hi - lo_t, :] + sign * delta
+        if zero_outside is not None:
+            idx = jnp.arange(new_lo, new_hi)[:, None]
+            new = jnp.where((idx >= 0) & (idx < zero_outside), new, jnp.zeros((), new.dtype))
+        win[target] = [new, new_lo]
+    return win["e"][0], win["e"][1], win["o"][0], win["o"][1]
+
+
+def _window(y: jax.Array, lo: int, start: int, stop: int) -> jax.Array:
+    """Stream indices ``[start, stop)`` of a window that starts at stream index ``lo``."""
+    if start < lo or stop > lo + y.shape[-2]:
+        raise AssertionError(f"window [{lo}, {lo + y.shape[-2]}) misses [{start}, {stop})")
+    return y[..., start - lo : stop - lo, :]
+
+
+def _lift_zero(
+    e: jax.Array, o: jax.Array, scheme: LiftingScheme, inverse: bool
+) -> tuple[jax.Array, jax.Array]:
+    """Lifting steps on whole streams (..., L, C) that are zero outside them (causal mode)."""
+    n, r = e.shape[-2], _reach(scheme)
+    pad = [(0, 0)] * (e.ndim - 2) + [(r, r), (0, 0)]
+    e, lo_e, o, lo_o = _lift_windows(jnp.pad(e, pad), jnp.pad(o, pad), -r, scheme, inverse, n)
+    return _window(e, lo_e, 0, n), _window(o, lo_o, 0, n)
+
+
+def _analyze_periodic_level(s: jax.Array, scheme: LiftingScheme) -> tuple[jax.Array, jax.Array]:
+    """One circular level: ``e[n] = s[2n - phase]``, ``o[n] = s[2n + 1 - phase]`` (mod length).
+
+    The input is extended circularly once (by the steps' reach), then lifted by slicing, so
+    XLA fuses a level into one pass instead of a circular shift per tap.
+    """
+    m, r, p = s.shape[-2] // 2, _reach(scheme), scheme.phase
+    ext = _wrap(s, -2 * r - p, 2 * (m + r) - p)
+    e, lo_e, o, lo_o = _lift_windows(ext[..., 0::2, :], ext[..., 1::2, :], -r, scheme, False)
+    return _window(e, lo_e, 0, m), _window(o, lo_o, 0, m)
+
+
+def _synthesize_periodic_level(e: jax.Array, o: jax.Array, scheme: LiftingScheme) -> jax.Array:
+    """Inverse of `_analyze_periodic_level`: streams (..., m, C) -> signal (..., 2m, C)."""
+    m, p = e.shape[-2], scheme.phase
+    r = _reach(scheme) + p
+    e, lo_e, o, lo_o = _lift_windows(_wrap(e, -r, m + r), _wrap(o, -r, m + r), -r, scheme, True)
+    # s[i] = s'[i + phase] with s'[2n] = e[n], s'[2n + 1] = o[n]
+    first, second = (
+        (_window(e, lo_e, 0, m), _window(o, lo_o, 0, m))
+        if p == 0
+        else (_window(o, lo_o, 0, m), _window(e, lo_e, 1, m + 1))
+    )
+    s = jnp.stack([first, second], axis=-2)
+    return s.reshape(s.shape[:-3] + (2 * m, s.shape[-1]))
+
+
 @functools.partial(jax.jit, static_argnames=("wavelet", "levels", "mode"))
 def _analyze_classical(x: jax.Array, wavelet: str, levels: int, mode: str) -> Coeffs:
     scheme = WAVELETS[wavelet]
-    circular = mode == "periodization"
     details = []
     s = x
     for _ in range(levels):
-        if circular:
-            s = jnp.roll(s, scheme.phase, axis=-2)
+        if mode == "periodization":
+            e, o = _analyze_periodic_level(s, scheme)
         else:
             n = s.shape[-2]
             front = 2 * scheme.lookahead + scheme.phase
             pad = [(0, 0)] * (s.ndim - 2) + [(front, (n + front) % 2), (0, 0)]
             s = jnp.pad(s, pad)
-        e, o = _lift(s[..., 0::2, :], s[..., 1::2, :], scheme, circular, inverse=False)
+            e, o = _lift_zero(s[..., 0::2, :], s[..., 1::2, :], scheme, inverse=False)
         details.append(o * scheme.scale_o)
         s = e * scheme.scale_e
     return Coeffs(s, tuple(details))
@@ -290,18 +374,17 @@ def _synthesize_classical(
     coeffs: Coeffs, wavelet: str, mode: str, lengths: tuple[int, ...]
 ) -> jax.Array:
     scheme = WAVELETS[wavelet]
-    circular = mode == "periodization"
     s = coeffs.approx
     for level in reversed(range(len(coeffs.details))):
         e = s / scheme.scale_e
         o = coeffs.details[level] / scheme.scale_o
-        e, o = _lift(e, o, scheme, circular, inverse=True)
+        if mode == "periodization":
+            s = _synthesize_periodic_level(e, o, scheme)
+            continue
+        e, o = _lift_zero(e, o, scheme, inverse=True)
         s = jnp.stack([e, o], axis=-2).reshape(e.shape[:-2] + (2 * e.shape[-2], e.shape[-1]))
-        if circular:
-            s = jnp.roll(s, -scheme.phase, axis=-2)
-        else:
-            front = 2 * scheme.lookahead + scheme.phase
-            s = s[..., front : front + lengths[level], :]
+        front = 2 * scheme.lookahead + scheme.phase
+        s = s[..., front : front + lengths[level], :]
     return s
 
 
@@ -469,7 +552,7 @@ def fixed_level(wavelet: Literal["haar", "db2"]) -> FixedLevel:
 
 
 def _lagged(y: jax.Array, taps: tuple[tuple[int, float], ...], dilation: int) -> jax.Array:
-    return sum(c * _shift(y, -lag * dilation, circular=False) for lag, c in taps)
+    return sum(c * _shift(y, -lag * dilation) for lag, c in taps)
 
 
 def fixed_level_analyze(
