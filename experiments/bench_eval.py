@@ -23,21 +23,29 @@ from envs import pusht as P
 from experiments.bench_train import synthetic_dataset
 from experiments.common import benchmark_main, sampler_arg
 from wpjax.algos import diffusion
+from wpjax.algos.base import Policy
 from wpjax.evaluate import throughput
+
+
+def dp_policy(quick: bool, sampler: str, steps: int) -> tuple[Policy, dict]:
+    """DP-T (the paper's Push-T size, or the quick one) sampling with `sampler`-`steps`.
+
+    Freshly initialised on a few synthetic episodes (for its normaliser): throughput does not
+    depend on the weights, and the same key gives the same params for every sampler.
+    """
+    base = diffusion.quick() if quick else diffusion.pusht()
+    cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps)
+    policy = diffusion.make_policy(cfg)
+    params = policy.init(jax.random.PRNGKey(0), synthetic_dataset(20, 2, episodes=4, length=40))
+    return policy, params
 
 
 def run(args: argparse.Namespace) -> dict:
     """Measure every (n_envs, sampler) pair; returns {"device", "rows"}."""
     env = P.PushT()
-    base = diffusion.quick() if args.quick else diffusion.pusht()
-    ds = synthetic_dataset(20, 2, episodes=4, length=40)
     rows = []
-    params = None
     for sampler, steps in args.samplers:
-        cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps)
-        policy = diffusion.make_policy(cfg)
-        if params is None:
-            params = policy.init(jax.random.PRNGKey(0), ds)
+        policy, params = dp_policy(args.quick, sampler, steps)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue

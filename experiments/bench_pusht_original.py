@@ -12,12 +12,24 @@ keypoint observations; SDL's dummy video driver is set anyway. Reported: env ste
 episodes/s over all processes (total / slowest process's wall time), "episodes/s (300)" =
 env steps/s / 300 (bench_eval's definition, comparable to the MJX table), and the mean
 steps/s of one process. The policy's own cost is included (negligible for these policies).
+
+`--dp-samplers ddim-10 ddpm-100` adds rows with a diffusion policy in the loop, evaluated the
+way Diffusion Policy evaluates on the original env: a gymnasium `AsyncVectorEnv` of
+`--dp-envs` envs (one process each, state observations), whose states are turned into our
+20-d keypoint observation, and one batched policy call (bench_eval's DP-T, paper size unless
+`--dp-quick`, jitted on JAX's default device, the GPU where there is one) per
+`n_action_steps` (8) env steps. This is the same policy and the same per-call work as
+`bench_eval`'s "with policy" column, so the two tables compare env + policy against env +
+policy. Episodes end and reset inside the vector env as they come (the observation history
+is not reset there; throughput does not depend on it). The policy's share of the wall time
+is reported.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib.util
 import json
 import multiprocessing as mp
@@ -30,6 +42,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from experiments.common import sampler_arg
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
@@ -165,6 +179,58 @@ def run_one(policy: str, processes: int, args: argparse.Namespace) -> dict:
     return row
 
 
+def run_dp(sampler: str, steps: int, n_envs: int, args: argparse.Namespace) -> dict:
+    """DP-T with `sampler`-`steps` stepping an `AsyncVectorEnv` of `n_envs` original envs."""
+    import gymnasium as gym
+    import jax
+    import jax.numpy as jnp
+
+    from envs import pusht as P
+    from experiments.bench_eval import dp_policy
+
+    policy, params = dp_policy(args.dp_quick, sampler, steps)
+    to, na = policy.obs_horizon, policy.action_horizon
+
+    def obs20(state5: jax.Array) -> jax.Array:  # the original's 5-d state -> our observation
+        return jnp.concatenate([P.keypoints(state5[2:5]).reshape(-1), state5[:2]])
+
+    @jax.jit
+    def act(hist: jax.Array, key: jax.Array) -> jax.Array:  # (n, to, 5) -> (n, na, 2)
+        obs = jax.vmap(jax.vmap(obs20))(hist.astype(jnp.float32))
+        keys = jax.random.split(key, hist.shape[0])
+        return jax.vmap(lambda o, k: policy.act(params, o, key=k))(obs, keys)
+
+    envs = gym.vector.AsyncVectorEnv([functools.partial(make_env, "state")] * n_envs,
+                                     context=args.start_method)
+    try:
+        obs, _ = envs.reset(seed=args.seed)
+        hist = np.repeat(np.asarray(obs)[:, None], to, axis=1)
+        key = jax.random.PRNGKey(args.seed)
+        rounds = max(1, -(-args.dp_steps // na))
+        policy_s = env_s = 0.0
+        for r in range(rounds + 1):  # round 0 compiles and warms up, untimed
+            key, sub = jax.random.split(key)
+            t0 = time.perf_counter()
+            actions = np.asarray(act(hist, sub))
+            t1 = time.perf_counter()
+            for i in range(na):
+                obs, *_ = envs.step(actions[:, i])
+                hist = np.concatenate([hist[:, 1:], np.asarray(obs)[:, None]], axis=1)
+            t2 = time.perf_counter()
+            if r > 0:
+                policy_s, env_s = policy_s + t1 - t0, env_s + t2 - t1
+    finally:
+        envs.close()
+    wall, n_steps = policy_s + env_s, n_envs * na * rounds
+    dev = jax.devices()[0]
+    return {"policy": f"DP-T {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}",
+            "obs_type": "state", "processes": n_envs, "policy_device":
+            f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "env_steps": n_steps,
+            "wall_s": wall, "env_steps_per_s": n_steps / wall,
+            "episodes_per_s_300": n_steps / wall / MAX_STEPS,
+            "env_steps_per_s_env_only": n_steps / env_s, "policy_share": policy_s / wall}
+
+
 def run(args: argparse.Namespace) -> dict:
     """Every (policy, processes) pair; returns {"host", "rows", ...}."""
     if not pusht_available():
@@ -185,6 +251,13 @@ def run(args: argparse.Namespace) -> dict:
             print(f"{policy:9s} {n:4d} processes {row['env_steps_per_s']:10.0f} env steps/s "
                   f"{row['episodes_per_s']:8.2f} episodes/s ({row['steps_per_s_per_process']:.0f} "
                   f"steps/s per process, success {row['success_rate']:.2f})", flush=True)
+    for sampler, steps in args.dp_samplers:
+        for n in args.dp_envs:
+            row = run_dp(sampler, steps, n, args)
+            rows.append(row)
+            print(f"{row['policy']} {n:4d} envs {row['env_steps_per_s']:10.0f} env steps/s "
+                  f"({row['episodes_per_s_300']:.2f} episodes/s; policy "
+                  f"{100 * row['policy_share']:.0f}% of wall)", flush=True)
     return {"host": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
             "gym_pusht": getattr(gym_pusht, "__version__", _dist_version("gym-pusht")),
             "pymunk": pymunk.version, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -201,11 +274,14 @@ def _dist_version(name: str) -> str:
 
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
-    lines = [f"Host {result['host']}; gym-pusht {result['gym_pusht']}, pymunk {result['pymunk']}",
-             "", "| policy | obs | processes | episodes | env steps/s | episodes/s |"
-             " episodes/s (300) | steps/s per process | success |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in result["rows"]:
+    lines = [f"Host {result['host']}; gym-pusht {result['gym_pusht']}, pymunk {result['pymunk']}"]
+    dp = [r for r in result["rows"] if "policy_share" in r]
+    fixed = [r for r in result["rows"] if "policy_share" not in r]
+    if fixed:
+        lines += ["", "| policy | obs | processes | episodes | env steps/s | episodes/s |"
+                  " episodes/s (300) | steps/s per process | success |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+    for r in fixed:
         if "error" in r:
             lines.append(f"| {r['policy']} | {r['obs_type']} | {r['processes']} | - | failed: "
                          f"{r['error'][:60].replace('|', '/')} | - | - | - | - |")
@@ -214,6 +290,15 @@ def to_markdown(result: dict) -> str:
                      f"{r['env_steps_per_s']:.4g} | {r['episodes_per_s']:.3g} | "
                      f"{r['episodes_per_s_300']:.3g} | {r['steps_per_s_per_process']:.4g} | "
                      f"{r['success_rate']:.2f} |")
+    if dp:
+        lines += ["", "With a diffusion policy in the loop (AsyncVectorEnv, one process per env):",
+                  "", "| policy | policy device | envs | env steps/s | episodes/s (300) |"
+                  " env steps/s (env time only) | policy share of wall |",
+                  "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['policy']} | {r['policy_device']} | {r['processes']} | "
+                  f"{r['env_steps_per_s']:.4g} | {r['episodes_per_s_300']:.3g} | "
+                  f"{r['env_steps_per_s_env_only']:.4g} | {100 * r['policy_share']:.0f}% |"
+                  for r in dp]
     return "\n".join(lines)
 
 
@@ -231,8 +316,17 @@ def parser() -> argparse.ArgumentParser:
                    help=f"worker process counts to measure (default: cores = {os.cpu_count()})")
     p.add_argument("--episodes", type=_positive, default=10,
                    help="episodes per process (default 10; each up to 300 steps)")
-    p.add_argument("--policies", nargs="+", choices=["random", "heuristic"],
-                   default=["random", "heuristic"], help="fixed policies (default: both)")
+    p.add_argument("--policies", nargs="*", choices=["random", "heuristic"],
+                   default=["random", "heuristic"],
+                   help="fixed policies (default: both; `--policies` alone: none)")
+    p.add_argument("--dp-samplers", type=sampler_arg, nargs="*", default=[], dest="dp_samplers",
+                   help="also run DP-T in the loop with these samplers, e.g. ddim-10 ddpm-100")
+    p.add_argument("--dp-envs", type=_positive, nargs="+", default=[os.cpu_count() or 1],
+                   dest="dp_envs", help="envs (= processes) of the DP rows (default: cores)")
+    p.add_argument("--dp-steps", type=_positive, default=96, dest="dp_steps",
+                   help="timed control steps per env of the DP rows (after one warm-up call)")
+    p.add_argument("--dp-quick", action="store_true", dest="dp_quick",
+                   help="tiny DP-T instead of the paper's (a quick check)")
     p.add_argument("--obs-type", default="environment_state_agent_pos", dest="obs_type",
                    choices=["environment_state_agent_pos", "state"],
                    help="gym-pusht obs_type (default: T keypoints + agent, the low-dim input)")

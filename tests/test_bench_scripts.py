@@ -122,6 +122,21 @@ def test_bench_pusht_original_tiny_run(tmp_path: Path) -> None:
         assert row["env_steps"] >= 1 and row["env_steps_per_s"] > 0
 
 
+@pytest.mark.skipif(not HAS_PUSHT, reason="gym-pusht not installed (optional: pip install "
+                    "gym-pusht)")
+def test_bench_pusht_original_with_dp_policy_in_the_loop(tmp_path: Path) -> None:
+    r = _run("-m", "experiments.bench_pusht_original", "--policies", "--dp-samplers", "ddim-2",
+             "--dp-envs", "2", "--dp-steps", "8", "--dp-quick", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    (row,) = json.loads((tmp_path / "bench_pusht_original.json").read_text())["rows"]
+    assert row["policy"] == "DP-T quick ddim-2" and row["processes"] == 2
+    # one warm-up call, then ceil(8 / n_action_steps) timed calls of n_action_steps env steps
+    assert row["env_steps"] % 2 == 0 and row["env_steps"] >= 16
+    assert 0 < row["policy_share"] < 1 and row["env_steps_per_s"] > 0
+    md = (tmp_path / "bench_pusht_original.md").read_text()
+    assert "With a diffusion policy in the loop" in md and "| policy | obs |" not in md
+
+
 def test_bench_torch_merges_bench_train_json(tmp_path: Path) -> None:
     torch_json = {"torch_device": "cuda:H", "torch": "2.11", "rows": [
         {"group": "BeT kitchen", "name": "MinGPT", "impl": "torch-eager", "batch": 64,
