@@ -204,6 +204,20 @@ def _shift(y: jax.Array, k: int) -> jax.Array:
     return jnp.concatenate([zeros, y[..., :k, :]], axis=-2)
 
 
+def _lift(e: jax.Array, o: jax.Array, scheme: LiftingScheme, inverse: bool):
+    """Lifting steps on whole streams, zero outside them (the causal mode's boundary)."""
+    steps = reversed(scheme.steps) if inverse else scheme.steps
+    sign = -1.0 if inverse else 1.0
+    for target, taps in steps:
+        src = e if target == "o" else o
+        delta = sum(c * _shift(src, k) for k, c in taps)
+        if target == "o":
+            o = o + sign * delta
+        else:
+            e = e + sign * delta
+    return e, o
+
+
 class Coeffs(NamedTuple):
     """Decimated coefficients: `approx` (..., T_L, C); `details[l]` of level l+1, finest first."""
 
@@ -277,15 +291,12 @@ def _lift_windows(
     lo: int,
     scheme: LiftingScheme,
     inverse: bool,
-    zero_outside: int | None = None,
 ) -> tuple[jax.Array, int, jax.Array, int]:
     """Lifting steps on windows of the streams, by slicing alone (no shifts, no padding).
 
     ``e[i]`` and ``o[i]`` hold stream index ``lo + i``. Each step keeps the part of its target
     whose taps all fall inside the source window, so the windows shrink by the taps' reach and
-    every step is a fusible slice-multiply-add. ``zero_outside=L`` keeps every stream zero
-    outside ``[0, L)`` after each step (the causal mode's boundary). Returns
-    ``(e, lo_e, o, lo_o)``.
+    every step is a fusible slice-multiply-add. Returns ``(e, lo_e, o, lo_o)``.
     """
     steps = reversed(scheme.steps) if inverse else scheme.steps
     sign = -1.0 if inverse else 1.0
@@ -298,11 +309,7 @@ def _lift_windows(
         delta = sum(
             c * src[..., new_lo + k - lo_s : new_hi + k - lo_s, :] for k, c in taps
         )
-        new = t[..., new_lo - lo_t : new_hi - lo_t, :] + sign * delta
-        if zero_outside is not None:
-            idx = jnp.arange(new_lo, new_hi)[:, None]
-            new = jnp.where((idx >= 0) & (idx < zero_outside), new, jnp.zeros((), new.dtype))
-        win[target] = [new, new_lo]
+        win[target] = [t[..., new_lo - lo_t : new_hi - lo_t, :] + sign * delta, new_lo]
     return win["e"][0], win["e"][1], win["o"][0], win["o"][1]
 
 
@@ -311,16 +318,6 @@ def _window(y: jax.Array, lo: int, start: int, stop: int) -> jax.Array:
     if start < lo or stop > lo + y.shape[-2]:
         raise AssertionError(f"window [{lo}, {lo + y.shape[-2]}) misses [{start}, {stop})")
     return y[..., start - lo : stop - lo, :]
-
-
-def _lift_zero(
-    e: jax.Array, o: jax.Array, scheme: LiftingScheme, inverse: bool
-) -> tuple[jax.Array, jax.Array]:
-    """Lifting steps on whole streams (..., L, C) that are zero outside them (causal mode)."""
-    n, r = e.shape[-2], _reach(scheme)
-    pad = [(0, 0)] * (e.ndim - 2) + [(r, r), (0, 0)]
-    e, lo_e, o, lo_o = _lift_windows(jnp.pad(e, pad), jnp.pad(o, pad), -r, scheme, inverse, n)
-    return _window(e, lo_e, 0, n), _window(o, lo_o, 0, n)
 
 
 def _analyze_periodic_level(s: jax.Array, scheme: LiftingScheme) -> tuple[jax.Array, jax.Array]:
@@ -363,7 +360,7 @@ def _analyze_classical(x: jax.Array, wavelet: str, levels: int, mode: str) -> Co
             front = 2 * scheme.lookahead + scheme.phase
             pad = [(0, 0)] * (s.ndim - 2) + [(front, (n + front) % 2), (0, 0)]
             s = jnp.pad(s, pad)
-            e, o = _lift_zero(s[..., 0::2, :], s[..., 1::2, :], scheme, inverse=False)
+            e, o = _lift(s[..., 0::2, :], s[..., 1::2, :], scheme, inverse=False)
         details.append(o * scheme.scale_o)
         s = e * scheme.scale_e
     return Coeffs(s, tuple(details))
@@ -381,7 +378,7 @@ def _synthesize_classical(
         if mode == "periodization":
             s = _synthesize_periodic_level(e, o, scheme)
             continue
-        e, o = _lift_zero(e, o, scheme, inverse=True)
+        e, o = _lift(e, o, scheme, inverse=True)
         s = jnp.stack([e, o], axis=-2).reshape(e.shape[:-2] + (2 * e.shape[-2], e.shape[-1]))
         front = 2 * scheme.lookahead + scheme.phase
         s = s[..., front : front + lengths[level], :]
