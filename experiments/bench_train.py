@@ -115,7 +115,8 @@ def run(args: argparse.Namespace) -> dict:
     """Run every case; returns {"device": ..., "rows": [...]}."""
     rows = []
     for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
-        impls = args.conv_impl if hasattr(pcfg.trunk, "conv_impl") else [None]
+        has_convs = hasattr(pcfg.trunk, "conv_impl")
+        impls = (args.conv_impl or [pcfg.trunk.conv_impl]) if has_convs else [None]
         for impl in impls:
             cfg = pcfg if impl is None else with_conv_impl(pcfg, impl)
             r = time_case(cfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
@@ -161,10 +162,11 @@ def parser() -> argparse.ArgumentParser:
                    help="subset of trunks: MinGPT WaveletNet DP-T DP-Wavelet")
     p.add_argument("--seeds", type=int, default=1,
                    help="seeds vmapped in one program, as in training (default 1)")
-    p.add_argument("--conv-impl", nargs="+", choices=["conv", "matmul"], default=["conv"],
+    p.add_argument("--conv-impl", nargs="+", choices=["conv", "matmul"], default=None,
                    dest="conv_impl",
                    help="dilated-conv implementation(s) of the wavelet trunks to time "
-                        "(default: conv, the presets')")
+                        "(default: each config's own: matmul for WaveletNet, conv for "
+                        "DP-Wavelet)")
     p.add_argument("--out", type=Path, default=None, help="folder for bench_train.{md,json}")
     return p
 

@@ -124,7 +124,9 @@ class WaveletConfig:
     splitter: Kind = "attention"
     converter: Kind = "conv"
     fuser: FuserKind = "cross"
-    conv_impl: ConvImpl = "conv"
+    # "matmul": 1.32x faster train step than "conv" for the BeT kitchen config on an H200
+    # (BENCHMARKS.md, GPU session 2); the same function and parameters
+    conv_impl: ConvImpl = "matmul"
 
     def __post_init__(self) -> None:
         for name in ("out_dim", "block_size", "n_levels", "n_embd", "n_head"):
