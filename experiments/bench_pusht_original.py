@@ -195,7 +195,7 @@ def run_dp(sampler: str, steps: int, n_envs: int, args: argparse.Namespace) -> d
         return jnp.concatenate([P.keypoints(state5[2:5]).reshape(-1), state5[:2]])
 
     @jax.jit
-    def act(hist: jax.Array, key: jax.Array) -> jax.Array:  # (n, to, 5) -> (n, na, 2)
+    def act(params: Any, hist: jax.Array, key: jax.Array) -> jax.Array:  # (n, to, 5) -> (n, na, 2)
         obs = jax.vmap(jax.vmap(obs20))(hist.astype(jnp.float32))
         keys = jax.random.split(key, hist.shape[0])
         return jax.vmap(lambda o, k: policy.act(params, o, key=k))(obs, keys)
@@ -211,7 +211,7 @@ def run_dp(sampler: str, steps: int, n_envs: int, args: argparse.Namespace) -> d
         for r in range(rounds + 1):  # round 0 compiles and warms up, untimed
             key, sub = jax.random.split(key)
             t0 = time.perf_counter()
-            actions = np.asarray(act(hist, sub))
+            actions = np.asarray(act(params, hist, sub))
             t1 = time.perf_counter()
             for i in range(na):
                 obs, *_ = envs.step(actions[:, i])
