@@ -27,16 +27,20 @@ from wpjax.algos.base import Policy
 from wpjax.evaluate import throughput
 
 
-def dp_policy(quick: bool, sampler: str, steps: int) -> tuple[Policy, dict]:
+def dp_policy(quick: bool, sampler: str, steps: int,
+              params: dict | None = None) -> tuple[Policy, dict]:
     """DP-T (the paper's Push-T size, or the quick one) sampling with `sampler`-`steps`.
 
-    Freshly initialised on a few synthetic episodes (for its normaliser): throughput does not
-    depend on the weights, and the same key gives the same params for every sampler.
+    Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
+    given: throughput does not depend on the weights, and the samplers share one network, so
+    pass the first call's params to the next.
     """
     base = diffusion.quick() if quick else diffusion.pusht()
     cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps)
     policy = diffusion.make_policy(cfg)
-    params = policy.init(jax.random.PRNGKey(0), synthetic_dataset(20, 2, episodes=4, length=40))
+    if params is None:
+        ds = synthetic_dataset(20, 2, episodes=4, length=40)
+        params = policy.init(jax.random.PRNGKey(0), ds)
     return policy, params
 
 
@@ -44,8 +48,9 @@ def run(args: argparse.Namespace) -> dict:
     """Measure every (n_envs, sampler) pair; returns {"device", "rows"}."""
     env = P.PushT()
     rows = []
+    params = None
     for sampler, steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, steps)
+        policy, params = dp_policy(args.quick, sampler, steps, params)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue

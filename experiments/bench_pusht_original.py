@@ -179,16 +179,14 @@ def run_one(policy: str, processes: int, args: argparse.Namespace) -> dict:
     return row
 
 
-def run_dp(sampler: str, steps: int, n_envs: int, args: argparse.Namespace) -> dict:
-    """DP-T with `sampler`-`steps` stepping an `AsyncVectorEnv` of `n_envs` original envs."""
+def run_dp(policy: Any, params: Any, label: str, n_envs: int, args: argparse.Namespace) -> dict:
+    """`policy` (bench_eval's DP-T) stepping an `AsyncVectorEnv` of `n_envs` original envs."""
     import gymnasium as gym
     import jax
     import jax.numpy as jnp
 
     from envs import pusht as P
-    from experiments.bench_eval import dp_policy
 
-    policy, params = dp_policy(args.dp_quick, sampler, steps)
     to, na = policy.obs_horizon, policy.action_horizon
 
     def obs20(state5: jax.Array) -> jax.Array:  # the original's 5-d state -> our observation
@@ -223,7 +221,7 @@ def run_dp(sampler: str, steps: int, n_envs: int, args: argparse.Namespace) -> d
         envs.close()
     wall, n_steps = policy_s + env_s, n_envs * na * rounds
     dev = jax.devices()[0]
-    return {"policy": f"DP-T {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}",
+    return {"policy": label,
             "obs_type": "state", "processes": n_envs, "policy_device":
             f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "env_steps": n_steps,
             "wall_s": wall, "env_steps_per_s": n_steps / wall,
@@ -251,9 +249,14 @@ def run(args: argparse.Namespace) -> dict:
             print(f"{policy:9s} {n:4d} processes {row['env_steps_per_s']:10.0f} env steps/s "
                   f"{row['episodes_per_s']:8.2f} episodes/s ({row['steps_per_s_per_process']:.0f} "
                   f"steps/s per process, success {row['success_rate']:.2f})", flush=True)
+    params = None
     for sampler, steps in args.dp_samplers:
+        from experiments.bench_eval import dp_policy  # jax and the policy only for DP rows
+
+        policy, params = dp_policy(args.dp_quick, sampler, steps, params)
+        label = f"DP-T {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
         for n in args.dp_envs:
-            row = run_dp(sampler, steps, n, args)
+            row = run_dp(policy, params, label, n, args)
             rows.append(row)
             print(f"{row['policy']} {n:4d} envs {row['env_steps_per_s']:10.0f} env steps/s "
                   f"({row['episodes_per_s_300']:.2f} episodes/s; policy "
