@@ -75,9 +75,15 @@ _S = 0.01  # MJX length unit per pixel (the scene is simulated in "metres" = pix
 # a pymunk-like penetration correction (pymunk's collision_bias corrects ~6 % per 10 ms step).
 SOLREF = (-600.0, -100.0)
 SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)
+# The scene's pairs give 34 contact rows (2 sphere-box, 8 plane-box x 4), nearly all apart at
+# any time. MJX's `max_contact_points` keeps the deepest ones: a row that does not penetrate
+# has a zero Jacobian, so the solve is the same while at most this many penetrate (at most 14
+# in 1.8 M random-target states, see docs/pusht.md), and cheaper (1.3x per env step).
+MAX_CONTACTS = 16
+N_CONTACT_ROWS = 34
 
 
-def _xml() -> str:
+def _xml(max_contacts: int | None = MAX_CONTACTS) -> str:
     def plane(name: str, pos: tuple[float, float], normal: tuple[float, float]) -> str:
         return (
             f'<geom name="{name}" type="plane" pos="{pos[0] * _S} {pos[1] * _S} 0" '
@@ -111,6 +117,8 @@ def _xml() -> str:
         for b in ("crossbar", "stem")
     )
     inertia = BLOCK_INERTIA * _S * _S
+    custom = ("" if max_contacts is None else
+              f'<custom><numeric name="max_contact_points" data="{max_contacts}"/></custom>')
     return f"""
 <mujoco model="pusht">
   <option timestep="{DT}" gravity="0 0 0" integrator="Euler" solver="Newton" iterations="4"
@@ -138,13 +146,21 @@ def _xml() -> str:
   <contact>
     {pairs}
   </contact>
+  {custom}
 </mujoco>
 """
 
 
-def make_mj_model() -> mujoco.MjModel:
-    """The MuJoCo scene (lengths in pixels / 100); qpos = (agent xy, block COG xy, angle)."""
-    return mujoco.MjModel.from_xml_string(_xml())
+def make_mj_model(max_contacts: int | None = MAX_CONTACTS) -> mujoco.MjModel:
+    """The MuJoCo scene (lengths in pixels / 100); qpos = (agent xy, block COG xy, angle).
+
+    ``max_contacts``: contact rows kept for the solve (the deepest; MJX's
+    ``max_contact_points``), None for all 34.
+    """
+    if max_contacts is not None and not 1 <= max_contacts <= N_CONTACT_ROWS:
+        raise ValueError(f"max_contacts must be in [1, {N_CONTACT_ROWS}] or None, "
+                         f"got {max_contacts}")
+    return mujoco.MjModel.from_xml_string(_xml(max_contacts))
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -261,6 +277,8 @@ class PushT(Env):
     [0, 2 pi) as the original's obs), ``state`` (5,) = the original's 5-d obs, ``coverage``,
     ``success`` (coverage > 0.95 now), ``max_coverage``, ``ever_success``, ``step``.
     ``done`` = 1 at step ``max_steps`` (or on success if ``terminate_on_success``).
+    ``max_contacts``: contact rows kept in each solve (the deepest, see ``MAX_CONTACTS``), None
+    for all 34.
     """
 
     def __init__(
@@ -270,13 +288,14 @@ class PushT(Env):
         terminate_on_success: bool = False,
         legacy: bool = True,
         solver_iterations: int = 4,
+        max_contacts: int | None = MAX_CONTACTS,
     ) -> None:
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         self.max_steps = int(max_steps)
         self.terminate_on_success = bool(terminate_on_success)
         self.legacy = bool(legacy)
-        mj = make_mj_model()
+        mj = make_mj_model(max_contacts)
         mj.opt.iterations = int(solver_iterations)
         mj.opt.ls_iterations = int(solver_iterations)
         self.mj_model = mj

@@ -9,6 +9,8 @@ For each number of parallel envs: env steps/s of the bare env (vmapped `step` un
 and DDPM-100. Throughput does not depend on the weights, so the policy is freshly initialised
 (on a few synthetic episodes for its normaliser). Times are the best of `--repeats` runs of
 `--steps` control steps after compilation; episodes/s = env steps/s / 300 (Push-T's episode).
+`--max-contacts all` times the env with all 34 contact rows in its solve (the default keeps
+the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ def dp_policy(quick: bool, sampler: str, steps: int,
 
 def run(args: argparse.Namespace) -> dict:
     """Measure every (n_envs, sampler) pair; returns {"device", "rows"}."""
-    env = P.PushT()
+    env = P.PushT(max_contacts=args.max_contacts)
     rows = []
     params = None
     for sampler, steps in args.samplers:
@@ -70,12 +72,14 @@ def run(args: argparse.Namespace) -> dict:
                   f"({row['episodes_per_s_with_policy']:.1f} episodes/s)", flush=True)
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-            "policy": "DP-T quick" if args.quick else "DP-T paper (9M)", "rows": rows}
+            "policy": "DP-T quick" if args.quick else "DP-T paper (9M)",
+            "max_contacts": args.max_contacts, "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
-    lines = [f"Device {result['device']}, policy {result['policy']}", "",
+    contacts = result.get("max_contacts") or "all"
+    lines = [f"Device {result['device']}, policy {result['policy']}, contact rows {contacts}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"
              " episodes/s (with policy) |", "|---|---|---|---|---|"]
     for r in result["rows"]:
@@ -83,6 +87,10 @@ def to_markdown(result: dict) -> str:
                      f"{r['env_steps_per_s_with_policy']:.3g} | "
                      f"{r['episodes_per_s_with_policy']:.3g} |")
     return "\n".join(lines)
+
+
+def _max_contacts(text: str) -> int | None:
+    return None if text == "all" else int(text)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -97,6 +105,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100, help="control steps per timed run")
     p.add_argument("--repeats", type=int, default=2, help="timed runs (best is kept)")
     p.add_argument("--quick", action="store_true", help="tiny DP-T instead of the paper's")
+    p.add_argument("--max-contacts", type=_max_contacts, default=P.MAX_CONTACTS,
+                   dest="max_contacts",
+                   help=f"contact rows kept in the env's solve, or 'all' (default "
+                        f"{P.MAX_CONTACTS}, the env's)")
     p.add_argument("--out", type=Path, default=None, help="folder for bench_eval.{md,json}")
     return p
 

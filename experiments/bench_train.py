@@ -75,13 +75,24 @@ def selected_cases(quick: bool, only: Sequence[str] | None = None) -> Iterator[t
 
 
 def time_case(policy_cfg, train_cfg: TrainConfig, obs_dim: int, action_dim: int, *,
-              make_policy, chunk: int, repeats: int, seeds: int = 1) -> dict:
-    """Compile once, then time `repeats` chunks of `chunk` steps (`seeds` vmapped seeds)."""
+              make_policy, chunk: int, repeats: int, seeds: int = 1,
+              compile_only: bool = False) -> dict:
+    """Compile once, then time `repeats` chunks of `chunk` steps (`seeds` vmapped seeds).
+
+    `compile_only`: compile the program without running it (fills a persistent compilation
+    cache; no device memory for activations) and report only `compile_s`."""
     ds = synthetic_dataset(obs_dim, action_dim)
     policy = make_policy(policy_cfg)
     trainer = make_train(policy, train_cfg, ds)
     states = trainer.init_states(jax.random.split(jax.random.PRNGKey(0), seeds))
     t0 = time.perf_counter()
+    if compile_only:
+        trainer.lower_train_chunks(states, chunk).compile()
+        nan = float("nan")
+        return {"params": param_count(jax.tree.map(lambda x: x[0], states.params["net"])),
+                "batch": train_cfg.batch_size, "seeds": seeds,
+                "compile_s": time.perf_counter() - t0, "ms_per_step": nan,
+                "samples_per_s": nan, "final_loss": nan}
     states, m = trainer.train_chunks(states, chunk)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
@@ -120,7 +131,8 @@ def run(args: argparse.Namespace) -> dict:
         for impl in impls:
             cfg = pcfg if impl is None else with_conv_impl(pcfg, impl)
             r = time_case(cfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
-                          repeats=args.repeats, seeds=args.seeds)
+                          repeats=args.repeats, seeds=args.seeds,
+                          compile_only=args.compile_only)
             r.update(group=group, name=name, conv_impl=impl)
             rows.append(r)
             print(f"{group:12s} {_label(r):24s} {r['samples_per_s']:10.0f} samples/s "
@@ -141,14 +153,15 @@ def to_markdown(result: dict) -> str:
     base = {"WaveletNet": "MinGPT", "DP-Wavelet": "DP-T"}
     by_name = {r["name"]: r for r in result["rows"]}
     lines = [f"Device {result['device']}", "",
-             "| config | trunk | params (M) | batch x seeds | ms/step | samples/s | vs baseline |",
-             "|---|---|---|---|---|---|---|"]
+             "| config | trunk | params (M) | batch x seeds | ms/step | samples/s | vs baseline |"
+             " compile s |", "|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         b = by_name.get(base.get(r["name"], ""))
         ratio = f"{r['samples_per_s'] / b['samples_per_s']:.2f}x" if b else "baseline"
+        comp = f"{r['compile_s']:.0f}" if "compile_s" in r else "-"
         lines.append(f"| {r['group']} | {_label(r)} | {r['params'] / 1e6:.2f} | {r['batch']} x "
                      f"{r.get('seeds', 1)} | {r['ms_per_step']:.2f} | {r['samples_per_s']:.0f} | "
-                     f"{ratio} |")
+                     f"{ratio} | {comp} |")
     return "\n".join(lines)
 
 
@@ -165,8 +178,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--conv-impl", nargs="+", choices=["conv", "matmul"], default=None,
                    dest="conv_impl",
                    help="dilated-conv implementation(s) of the wavelet trunks to time "
-                        "(default: each config's own: matmul for WaveletNet, conv for "
-                        "DP-Wavelet)")
+                        "(default: each config's own, matmul for both)")
+    p.add_argument("--compile-only", action="store_true", dest="compile_only",
+                   help="only compile each program (with JAX_COMPILATION_CACHE_DIR set, this "
+                        "fills the cache for a later timed run) and report compile times")
     p.add_argument("--out", type=Path, default=None, help="folder for bench_train.{md,json}")
     return p
 

@@ -40,17 +40,18 @@ step() {  # step NAME SECONDS CMD...: run CMD under a time limit, log to $out/lo
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm \
   --format=csv > "$out/gpu.txt" 2>&1 || true
 # 0. dilated-conv implementation of the wavelet trunks with 1 and 3 vmapped seeds (conv vs
-#    matmul). Their compiles (over 100 s each for DP-Wavelet on a GPU) first run side by side
-#    in background processes, which fill the persistent cache (timings discarded); the timed
-#    runs then go one at a time and find their programs compiled.
+#    matmul). Their compiles (about 210 s each for DP-Wavelet on an H100 host) first run side
+#    by side in background processes (`--compile-only`: no step runs, so little device memory)
+#    that fill the persistent cache; the timed runs then go one at a time and find their
+#    programs compiled.
 if [[ " ${SKIP:-} " != *" convimpl "* ]]; then
   t0=$SECONDS
   for s in 1 3; do
     for c in "DP-Wavelet conv" "DP-Wavelet matmul" "WaveletNet conv" "WaveletNet matmul" \
              "DP-T conv" "MinGPT conv"; do
       set -- $c
-      XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 timeout 240 python -m experiments.bench_train \
-        "${q[@]}" --only "$1" --seeds "$s" --conv-impl "$2" --repeats 1 \
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 timeout 330 python -m experiments.bench_train \
+        "${q[@]}" --only "$1" --seeds "$s" --conv-impl "$2" --compile-only \
         > "$out/log-warm-$1-$2-s$s.txt" 2>&1 &
     done
   done

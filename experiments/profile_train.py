@@ -16,7 +16,11 @@ the op it came from (`jvp(WaveletNet)/level_0/predict/conv_general_dilated`, wit
   * by primitive (the last name: `conv_general_dilated`, `dot_general`, ...).
 
 Shares are of the summed kernel time (kernels on different streams may overlap, so the sum
-can exceed wall time); "step ms" is the traced chunk's wall time per step. Tables are
+can exceed wall time); "step ms" is the traced chunk's wall time per step. On a GPU, XLA
+records runs of kernels as command buffers (CUDA graphs), whose traces carry no per-kernel
+instruction names; the profile therefore turns them off (`--xla_gpu_enable_command_buffer=`)
+unless `--command-buffers` is given. Without them every kernel is a separate launch, so "step
+ms" is then longer than bench_train's step (the kernel times are the same). Tables are
 printed and, with `--out`, saved as profile_train.{md,json} (the raw trace stays in
 `--trace-dir` when given).
 """
@@ -26,6 +30,7 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
+import os
 import re
 import tempfile
 import time
@@ -40,7 +45,9 @@ from wpjax.train import make_train
 
 _INSTR = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name="([^"]*)"')
 _MODULE = re.compile(r"^(?:transpose\()?jvp\(([A-Z]\w*)\)\)?$")
-_PLAIN = re.compile(r"^[A-Za-z_]\w*$")
+# a submodule name, or `name.method` for a module method other than __call__ (Flax's scope for
+# e.g. `analysis_0.analyze`)
+_PLAIN = re.compile(r"^[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)?$")
 _RNG = re.compile(r"threefry|_bernoulli|_uniform|_normal|_randint|random_bits")
 _CONTROL = re.compile(r"^(while|conditional|call)(\.\d+)?$")
 
@@ -195,12 +202,28 @@ def parser() -> argparse.ArgumentParser:
                    help="module names kept in the by-module table (default 3)")
     p.add_argument("--trace-dir", default=None,
                    help="keep the raw traces here (one folder per case; default: a temp dir)")
+    p.add_argument("--command-buffers", action="store_true",
+                   help="keep XLA:GPU's command buffers (CUDA graphs): the step as bench_train "
+                        "runs it, but kernels inside them are not attributed")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_train.{md,json}")
     return p
 
 
+NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
+
+
+def without_command_buffers(xla_flags: str) -> str:
+    """`xla_flags` (an XLA_FLAGS value) with XLA:GPU's command buffers turned off."""
+    kept = [f for f in xla_flags.split() if not f.startswith("--xla_gpu_enable_command_buffer")]
+    return " ".join([*kept, NO_COMMAND_BUFFERS])
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run, print and (with --out) save the tables."""
+    args = parser().parse_args(argv)
+    if not args.command_buffers:
+        # read when the GPU backend starts, i.e. before the first computation of the process
+        os.environ["XLA_FLAGS"] = without_command_buffers(os.environ.get("XLA_FLAGS", ""))
     benchmark_main("profile_train", parser, run, to_markdown, argv)
 
 

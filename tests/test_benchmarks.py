@@ -37,11 +37,19 @@ def test_train_table_reports_ratio_to_baseline():
          "ms_per_step": 4.0, "samples_per_s": 16000.0},
     ]}
     md = bench_train.to_markdown(result)
-    assert "| BeT kitchen | WaveletNet | 3.00 | 64 x 1 | 4.00 | 16000 | 0.25x |" in md
+    assert "| BeT kitchen | WaveletNet | 3.00 | 64 x 1 | 4.00 | 16000 | 0.25x | - |" in md
     assert "baseline" in md
-    result["rows"][1].update(conv_impl="matmul", seeds=3, samples_per_s=48000.0)
+    result["rows"][1].update(conv_impl="matmul", seeds=3, samples_per_s=48000.0, compile_s=61.4)
     md = bench_train.to_markdown(result)
-    assert "| BeT kitchen | WaveletNet [matmul conv] | 3.00 | 64 x 3 | 4.00 | 48000 | 0.75x |" in md
+    assert ("| BeT kitchen | WaveletNet [matmul conv] | 3.00 | 64 x 3 | 4.00 | 48000 | 0.75x "
+            "| 61 |") in md
+
+
+def test_bench_train_compile_only_compiles_without_running():
+    out = bench_train.run(bench_train.parser().parse_args(
+        ["--quick", "--only", "MinGPT", "--compile-only", "--chunk", "1"]))
+    (row,) = out["rows"]
+    assert row["compile_s"] > 0 and row["ms_per_step"] != row["ms_per_step"]  # NaN: not run
 
 
 def test_with_conv_impl_touches_only_wavelet_trunks():
@@ -51,3 +59,11 @@ def test_with_conv_impl_touches_only_wavelet_trunks():
     cfg = bench_train.with_conv_impl(diffusion.quick_wavelet(), "matmul")
     assert cfg.trunk.conv_impl == "matmul"
     assert cfg == dataclasses.replace(diffusion.quick_wavelet(), trunk=cfg.trunk)
+
+
+def test_bench_eval_max_contacts_flag():
+    from envs import pusht
+
+    assert bench_eval.parser().parse_args([]).max_contacts == pusht.MAX_CONTACTS
+    assert bench_eval.parser().parse_args(["--max-contacts", "all"]).max_contacts is None
+    assert bench_eval.parser().parse_args(["--max-contacts", "10"]).max_contacts == 10

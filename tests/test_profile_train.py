@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,9 @@ from experiments import profile_train as pt
         ("jit(f)/vmap()/while/body/closed_call/jvp(TransformerForDiffusion)/layer_1/Dropout_0/"
          "jit(_bernoulli)/jit(_uniform)/vmap()/while/body/closed_call/shift_left", 5,
          ("forward", "TransformerForDiffusion/layer_1/Dropout_0", "rng")),
+        ("jit(f)/vmap()/while/body/closed_call/transpose(jvp(WaveletNet))/core/"
+         "analysis_1.analyze/P/layer_0/conv/dot_general", 4,
+         ("backward", "WaveletNet/core/analysis_1.analyze/P", "dot_general")),
         ("jit(f)/vmap()/while/body/closed_call/mul", 3, ("other", "(outside modules)", "mul")),
     ],
 )
@@ -40,8 +44,15 @@ def test_op_names_reads_instruction_metadata() -> None:
                                 "dot.2": "jit(f)/transpose(jvp(M))/d"}
 
 
-def test_profile_tiny_run(tmp_path: Path) -> None:
+def test_without_command_buffers_replaces_the_flag() -> None:
+    assert pt.without_command_buffers("") == pt.NO_COMMAND_BUFFERS
+    flags = "--xla_gpu_enable_command_buffer=FUSION --xla_dump_to=/tmp/x"
+    assert pt.without_command_buffers(flags) == f"--xla_dump_to=/tmp/x {pt.NO_COMMAND_BUFFERS}"
+
+
+def test_profile_tiny_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A real traced chunk on CPU: kernel time is found, mostly mapped to modules, saved."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)  # main() sets it; restored afterwards
     pt.main(["--quick", "--chunk", "1", "--only", "MinGPT", "--out", str(tmp_path)])
     row = json.loads((tmp_path / "profile_train.json").read_text())["result"]["rows"][0]
     assert row["name"] == "MinGPT" and row["kernels_per_step"] > 10
@@ -51,3 +62,4 @@ def test_profile_tiny_run(tmp_path: Path) -> None:
     assert any(k.startswith("MinGPT") for k in row["by_module"])
     assert abs(sum(row["by_module"].values()) - row["kernel_ms_per_step"]) < 1e-6
     assert "| primitive |" in (tmp_path / "profile_train.md").read_text()
+    assert os.environ["XLA_FLAGS"] == pt.NO_COMMAND_BUFFERS

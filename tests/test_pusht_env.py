@@ -240,3 +240,41 @@ def test_original_seed_state_matches_numpy_legacy_draw():
     want = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400)]
     np.testing.assert_array_equal(s[:4], want)
     assert s.shape == (5,) and np.isfinite(s).all()
+
+
+def _penetrating(env: P.PushT, agent, cog_pose) -> jax.Array:
+    """Number of penetrating contact rows at (agent (2,), cog_pose (3,)), pixels."""
+    from mujoco import mjx
+
+    qpos = jnp.concatenate([agent * P._S, cog_pose[:2] * P._S, cog_pose[2:3]])
+    d = mjx.forward(env.model, env._data0.replace(qpos=qpos))
+    return jnp.sum(d._impl.contact.dist < 0)
+
+
+def test_max_contacts_keeps_the_solve_while_few_penetrate():
+    # States around the walls and the agent (block COG within 60 px of a wall or corner, agent
+    # near the block, moving): the solve with the 16 deepest contact rows equals the solve
+    # with all 34 wherever at most 16 penetrate; with 4 rows it does not (the states exercise
+    # the walls).
+    full, kept, few = P.PushT(max_contacts=None), P.PushT(), P.PushT(max_contacts=4)
+    assert full._data0._impl.contact.dist.shape == (P.N_CONTACT_ROWS,)
+    assert kept._data0._impl.contact.dist.shape == (P.MAX_CONTACTS,)
+    rng = np.random.default_rng(0)
+    n = 512
+    side = rng.integers(0, 2, size=(n, 2))
+    cog = np.where(side, rng.uniform(445, 500, (n, 2)), rng.uniform(10, 65, (n, 2)))
+    cog[: n // 4, 1] = rng.uniform(100, 400, n // 4)  # one wall only
+    pose = np.concatenate([cog, rng.uniform(-np.pi, np.pi, (n, 1))], 1).astype(np.float32)
+    agent = (cog + rng.normal(0, 40, (n, 2))).astype(np.float32)
+    vel = rng.normal(0, 300, (n, 2)).astype(np.float32)
+    solve = {k: jax.jit(jax.vmap(e._solve)) for k, e in (("full", full), ("kept", kept),
+                                                            ("few", few))}
+    v = {k: np.asarray(f(agent, vel, pose)) for k, f in solve.items()}
+    count = np.asarray(jax.jit(jax.vmap(lambda a, p: _penetrating(full, a, p)))(agent, pose))
+    ok = count <= P.MAX_CONTACTS
+    assert ok.mean() > 0.95 and (count > 4).sum() > 50, np.bincount(count)
+    scale = np.abs(v["full"]).max(axis=1, keepdims=True) + 1.0
+    np.testing.assert_allclose(v["kept"][ok] / scale[ok], v["full"][ok] / scale[ok], atol=1e-4)
+    assert np.abs(v["few"] - v["full"]).max(axis=1)[count > 4].max() > 1.0
+    with pytest.raises(ValueError, match="max_contacts"):
+        P.PushT(max_contacts=0)

@@ -191,7 +191,9 @@ class DPWaveletConfig:
     splitter: Kind = "attention"
     converter: Kind = "conv"
     fuser: FuserKind = "mean"
-    conv_impl: ConvImpl = "conv"
+    # "matmul": 1.30x faster train step than "conv" for the Push-T config on an H100
+    # (BENCHMARKS.md, GPU session 3); the same function and parameters
+    conv_impl: ConvImpl = "matmul"
 
     def __post_init__(self) -> None:
         for name in ("action_dim", "obs_dim", "horizon", "n_obs_steps", "n_layer", "n_head"):
