@@ -117,9 +117,10 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
     ds = synthetic_dataset(obs_dim, action_dim)
     trainer = make_train(make_policy(policy_cfg), train_cfg, ds)
     states = trainer.init_states(jnp.stack([jax.random.PRNGKey(0)]))
-    # The engine's own jitted program (bench_train's, so a persistent compilation cache
-    # shared with a bench_train run makes this compile a cache hit); its optimised HLO is
-    # re-read through lower().compile(), a second cache hit.
+    # The engine's own jitted program, bench_train's (with `--command-buffers`, a persistent
+    # compilation cache shared with a bench_train run makes this compile a cache hit; without,
+    # the XLA flags differ and it compiles anew); its optimised HLO is re-read through
+    # lower().compile(), a cache hit.
     states, m = trainer.train_chunks(states, chunk)
     jax.block_until_ready(m)
     names = op_names(trainer.lower_train_chunks(states, chunk).compile().as_text())
