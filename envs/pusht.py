@@ -266,6 +266,17 @@ def _keypoints(block_pose: jax.Array) -> jax.Array:
     return block_pose[:2] + jnp.asarray(KEYPOINTS_LOCAL) @ _rot(block_pose[2]).T
 
 
+def observation(state5: jax.Array) -> jax.Array:
+    """The env's observation from the original's 5-d state (agent x, y, block x, y, angle):
+    (5,) -> (20,) = 9 block keypoints (x, y), then the agent (x, y), pixels."""
+    state5 = _check_pose("state5", state5, 5)
+    return _observation(state5[2:5], state5[:2])
+
+
+def _observation(block_pose: jax.Array, agent_pos: jax.Array) -> jax.Array:
+    return jnp.concatenate([_keypoints(block_pose).reshape(-1), agent_pos])
+
+
 # ----------------------------------------------------------------------------- env
 class PushT(Env):
     """Push-T on MJX, brax Env API; obs (20,) = 9 block keypoints (x, y) + agent (x, y), pixels.
@@ -398,7 +409,7 @@ class PushT(Env):
         max_cov = jnp.maximum(max_cov, cov)
         ever = jnp.maximum(ever, success.astype(jnp.float32))
         wrapped = pose.at[2].set(jnp.mod(pose[2], 2 * jnp.pi))
-        obs = jnp.concatenate([_keypoints(pose).reshape(-1), phys["agent_pos"]])
+        obs = _observation(pose, phys["agent_pos"])
         reward = jnp.clip(cov / SUCCESS_THRESHOLD, 0.0, 1.0)
         done = step >= self.max_steps
         if self.terminate_on_success:

@@ -189,12 +189,9 @@ def run_dp(policy: Any, params: Any, label: str, n_envs: int, args: argparse.Nam
 
     to, na = policy.obs_horizon, policy.action_horizon
 
-    def obs20(state5: jax.Array) -> jax.Array:  # the original's 5-d state -> our observation
-        return jnp.concatenate([P.keypoints(state5[2:5]).reshape(-1), state5[:2]])
-
     @jax.jit
     def act(params: Any, hist: jax.Array, key: jax.Array) -> jax.Array:  # (n, to, 5) -> (n, na, 2)
-        obs = jax.vmap(jax.vmap(obs20))(hist.astype(jnp.float32))
+        obs = jax.vmap(jax.vmap(P.observation))(hist.astype(jnp.float32))
         keys = jax.random.split(key, hist.shape[0])
         return jax.vmap(lambda o, k: policy.act(params, o, key=k))(obs, keys)
 

@@ -85,13 +85,13 @@ def time_case(policy_cfg, train_cfg: TrainConfig, obs_dim: int, action_dim: int,
     policy = make_policy(policy_cfg)
     trainer = make_train(policy, train_cfg, ds)
     states = trainer.init_states(jax.random.split(jax.random.PRNGKey(0), seeds))
+    row = {"params": param_count(jax.tree.map(lambda x: x[0], states.params["net"])),
+           "batch": train_cfg.batch_size, "seeds": seeds}
     t0 = time.perf_counter()
     if compile_only:
         trainer.lower_train_chunks(states, chunk).compile()
         nan = float("nan")
-        return {"params": param_count(jax.tree.map(lambda x: x[0], states.params["net"])),
-                "batch": train_cfg.batch_size, "seeds": seeds,
-                "compile_s": time.perf_counter() - t0, "ms_per_step": nan,
+        return {**row, "compile_s": time.perf_counter() - t0, "ms_per_step": nan,
                 "samples_per_s": nan, "final_loss": nan}
     states, m = trainer.train_chunks(states, chunk)
     jax.block_until_ready(m)
@@ -104,9 +104,7 @@ def time_case(policy_cfg, train_cfg: TrainConfig, obs_dim: int, action_dim: int,
         times.append(time.perf_counter() - t0)
     step_s = float(np.median(times)) / chunk
     return {
-        "params": param_count(jax.tree.map(lambda x: x[0], states.params["net"])),
-        "batch": train_cfg.batch_size,
-        "seeds": seeds,
+        **row,
         "compile_s": compile_s,
         "ms_per_step": 1e3 * step_s,
         "samples_per_s": seeds * train_cfg.batch_size / step_s,

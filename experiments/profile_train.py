@@ -154,6 +154,9 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
 
 def run(args: argparse.Namespace) -> dict:
     """Profile every selected case; returns {"device", "rows"}."""
+    if not args.command_buffers:
+        # read when the GPU backend starts, i.e. before the process's first computation
+        os.environ["XLA_FLAGS"] = without_command_buffers(os.environ.get("XLA_FLAGS", ""))
     rows = []
     for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
         tdir = str(Path(args.trace_dir) / name) if args.trace_dir else None
@@ -221,10 +224,6 @@ def without_command_buffers(xla_flags: str) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     """Run, print and (with --out) save the tables."""
-    args = parser().parse_args(argv)
-    if not args.command_buffers:
-        # read when the GPU backend starts, i.e. before the first computation of the process
-        os.environ["XLA_FLAGS"] = without_command_buffers(os.environ.get("XLA_FLAGS", ""))
     benchmark_main("profile_train", parser, run, to_markdown, argv)
 
 

@@ -97,6 +97,15 @@ def test_keypoints_follow_pose():
     np.testing.assert_allclose(kp, np.stack([-loc[:, 1], loc[:, 0]], 1), atol=1e-4)
 
 
+def test_observation_of_the_original_state_is_the_env_obs(env):
+    # the env's obs is `observation` of its 5-d state (angle wrapped there: same keypoints)
+    st = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), 8))
+    obs = np.asarray(jax.vmap(P.observation)(st.info["state"]))
+    np.testing.assert_allclose(obs, np.asarray(st.obs), atol=1e-3)
+    with pytest.raises(ValueError, match="state5"):
+        P.observation(jnp.zeros(4))
+
+
 def test_pose_cog_roundtrip():
     pose = jnp.array([200.0, 300.0, 1.3])
     np.testing.assert_allclose(P.cog_to_pose(P.pose_to_cog(pose)), pose, atol=1e-4)
