@@ -28,12 +28,7 @@ printed and, with `--out`, saved as profile_train.{md,json} (the raw trace stays
 from __future__ import annotations
 
 import argparse
-import collections
-import glob
 import os
-import re
-import tempfile
-import time
 from pathlib import Path
 
 import jax
@@ -41,74 +36,31 @@ import jax.numpy as jnp
 
 from experiments.bench_train import selected_cases, synthetic_dataset, with_conv_impl
 from experiments.common import benchmark_main
+from experiments.profiling import (
+    NO_COMMAND_BUFFERS,
+    breakdown,
+    module_path,
+    op_names,
+    share_table,
+    traced_run,
+    without_command_buffers,
+)
 from wpjax.train import make_train
 
-_INSTR = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name="([^"]*)"')
-_MODULE = re.compile(r"^(?:transpose\()?jvp\(([A-Z]\w*)\)\)?$")
-# a submodule name, or `name.method` for a module method other than __call__ (Flax's scope for
-# e.g. `analysis_0.analyze`)
-_PLAIN = re.compile(r"^[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)?$")
-_RNG = re.compile(r"threefry|_bernoulli|_uniform|_normal|_randint|random_bits")
-_CONTROL = re.compile(r"^(while|conditional|call)(\.\d+)?$")
-
-
-def op_names(hlo_text: str) -> dict[str, str]:
-    """HLO instruction name -> op_name metadata (the JAX name stack) of optimised HLO text."""
-    out = {}
-    for line in hlo_text.splitlines():
-        m = _INSTR.match(line)
-        if m:
-            out.setdefault(m.group(1), m.group(2))
-    return out
+__all__ = ["NO_COMMAND_BUFFERS", "classify", "op_names", "without_command_buffers", "main"]
 
 
 def classify(op_name: str, depth: int) -> tuple[str, str, str]:
     """(pass, module path, primitive) of a JAX name stack such as
     'jit(f)/vmap()/while/body/closed_call/transpose(jvp(WaveletNet))/level_0/conv/conv_general_dilated'.
 
-    The module path starts at the outermost Flax module (`jvp(Name)`) and keeps the plain
-    names after it (submodules); random-number ops (dropout masks, noise) are primitive "rng".
+    The pass is "backward" under `transpose(...)`, "forward" inside a module, else "other"
+    (optimiser, data); module path and primitive as `profiling.module_path`.
     """
-    parts = [p for p in op_name.split("/") if p]
+    module, primitive = module_path(op_name, depth)
     backward = "transpose(" in op_name
-    modules: list[str] = []
-    for i, p in enumerate(parts[:-1]):
-        m = _MODULE.match(p)
-        if m:
-            modules = [m.group(1)]
-            for q in parts[i + 1:-1]:
-                if not _PLAIN.match(q) or q in ("while", "body", "cond", "closed_call"):
-                    break
-                modules.append(q)
-            break
-    primitive = "rng" if _RNG.search(op_name) else (parts[-1] if parts else "?")
-    pass_ = "backward" if backward else ("forward" if modules else "other")
-    return pass_, "/".join(modules[:depth]) or "(outside modules)", primitive
-
-
-def kernel_events(trace_dir: str) -> list[tuple[str, float]]:
-    """(hlo_op, duration in s) of every device kernel in the newest trace under trace_dir.
-
-    Control-flow thunks (`while`, `conditional`, `call`: CPU only) are left out, since their
-    durations contain their bodies' kernels."""
-    from jax.profiler import ProfileData
-
-    files = sorted(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True))
-    if not files:
-        raise RuntimeError(f"no .xplane.pb trace under {trace_dir}")
-    pd = ProfileData.from_file(files[-1])
-    planes = list(pd.planes)
-    device = [p for p in planes if p.name.startswith("/device:") and "GPU" in p.name.upper()]
-    chosen = device or [p for p in planes if p.name == "/host:CPU"]
-    events = []
-    for plane in chosen[:1]:
-        for line in plane.lines:
-            for e in line.events:
-                stats = dict(e.stats)
-                op = stats.get("hlo_op")
-                if op is not None and not _CONTROL.match(str(op)):
-                    events.append((str(op), float(e.duration_ns) * 1e-9))
-    return events
+    inside = module != "(outside modules)"
+    return ("backward" if backward else ("forward" if inside else "other")), module, primitive
 
 
 def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_policy,
@@ -124,31 +76,20 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
     states, m = trainer.train_chunks(states, chunk)
     jax.block_until_ready(m)
     names = op_names(trainer.lower_train_chunks(states, chunk).compile().as_text())
-    tdir = trace_dir or tempfile.mkdtemp(prefix="wpjax-profile-")
-    with jax.profiler.trace(tdir):
-        t0 = time.perf_counter()
-        states, m = trainer.train_chunks(states, chunk)
-        jax.block_until_ready(m)
-        wall = time.perf_counter() - t0
-    events = kernel_events(tdir)
-    by = {k: collections.Counter() for k in ("pass", "module", "primitive")}
-    unmapped = 0.0
-    for op, dur in events:
-        name = names.get(op)
-        if name is None:  # instructions XLA inserted (copies, ...) carry no name stack
-            unmapped += dur
-            p, mod, prim = "other", "(no metadata)", op.split(".")[0]
-        else:
-            p, mod, prim = classify(name, depth)
-        by["pass"][p] += dur
-        by["module"][mod] += dur
-        by["primitive"][prim] += dur
-    total = sum(d for _, d in events)
+    wall, events = traced_run(lambda: trainer.train_chunks(states, chunk)[1], trace_dir)
+
+    def keys(name: str | None, op: str) -> dict[str, str]:
+        if name is None:
+            return {"pass": "other", "module": "(no metadata)", "primitive": op.split(".")[0]}
+        p, mod, prim = classify(name, depth)
+        return {"pass": p, "module": mod, "primitive": prim}
+
+    b = breakdown(events, names, keys, scale=1e3 / chunk)
     return {
         "batch": train_cfg.batch_size, "chunk": chunk, "step_ms": 1e3 * wall / chunk,
-        "kernel_ms_per_step": 1e3 * total / chunk, "kernels_per_step": len(events) / chunk,
-        "unmapped_ms_per_step": 1e3 * unmapped / chunk,
-        **{f"by_{k}": {n: 1e3 * t / chunk for n, t in c.most_common()} for k, c in by.items()},
+        "kernel_ms_per_step": b["kernel"], "kernels_per_step": b["kernels"] / chunk,
+        "unmapped_ms_per_step": b["unmapped"],
+        **{f"by_{k}": b[f"by_{k}"] for k in ("pass", "module", "primitive")},
     }
 
 
@@ -185,10 +126,7 @@ def to_markdown(result: dict, top: int = 12) -> str:
                   f"summed, {r['kernels_per_step']:.0f} kernels per step; "
                   f"{r['unmapped_ms_per_step']:.3f} ms without name metadata", ""]
         for key in ("pass", "module", "primitive"):
-            lines += [f"| {key} | ms/step | share |", "|---|---|---|"]
-            for n, ms in list(r[f"by_{key}"].items())[:top]:
-                lines.append(f"| {n} | {ms:.3f} | {100 * ms / tot:.1f}% |")
-            lines.append("")
+            lines += share_table(key, r[f"by_{key}"], tot, "ms/step", top)
     return "\n".join(lines)
 
 
@@ -211,15 +149,6 @@ def parser() -> argparse.ArgumentParser:
                         "runs it, but kernels inside them are not attributed")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_train.{md,json}")
     return p
-
-
-NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
-
-
-def without_command_buffers(xla_flags: str) -> str:
-    """`xla_flags` (an XLA_FLAGS value) with XLA:GPU's command buffers turned off."""
-    kept = [f for f in xla_flags.split() if not f.startswith("--xla_gpu_enable_command_buffer")]
-    return " ".join([*kept, NO_COMMAND_BUFFERS])
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -6,7 +6,9 @@ Policy's `MultiStepWrapper`), calls the UNBATCHED `policy.act(params, obs_histor
 (vmapped here) every `policy.action_horizon` control steps and executes the returned chunk
 step by step. Everything runs inside one `jax.jit` of a nested `lax.scan` (outer: action
 chunks, inner: the steps of one chunk). An environment that reports `done` (or reaches
-`max_steps`) is frozen: its state, observation history and statistics stop changing.
+`max_steps`) is frozen: its state, observation history and statistics stop changing. Policy
+calls and env steps run under the name scopes `policy` and `env`, so that a profile of the
+program (`experiments/profile_eval.py`) can tell their kernels apart.
 
 Records hold per-episode statistics (max reward, final reward, success-ever, length) plus the
 info traces / final info values the caller asks for by key. `rollout_seeds` vmaps the same
@@ -195,7 +197,8 @@ def _rollout_fn(
             t, action = xs  # t scalar int32, action (n_envs, A)
             state = carry["state"]
             active = (~carry["finished"]) & (t < max_steps)
-            new = v_step(state, action)
+            with jax.named_scope("env"):
+                new = v_step(state, action)
             state = _where_tree(active, new, state)
             reward = jnp.asarray(new.reward, jnp.float32)
             new_obs = jnp.asarray(state.obs)
@@ -222,7 +225,8 @@ def _rollout_fn(
         def chunk(carry, c):
             k = jax.random.fold_in(act_key, c)
             keys = _constrain(jax.random.split(k, n_envs), mesh, env_axis)
-            acts = act_v(carry["hist"], keys)  # (n_envs, >=Ha, A)
+            with jax.named_scope("policy"):
+                acts = act_v(carry["hist"], keys)  # (n_envs, >=Ha, A)
             if acts.ndim != 3 or acts.shape[1] < ha:
                 raise ValueError(
                     f"policy.act must return (n_action_steps >= action_horizon={ha}, action_dim), "

@@ -1,0 +1,153 @@
+"""Where an evaluation rollout's device time goes: policy sampling vs the MJX env step.
+
+    python -m experiments.profile_eval                        # DP-T DDIM-10, 16,384 envs
+    python -m experiments.profile_eval --n-envs 4096 --samplers ddim-10 ddpm-100
+    python -m experiments.profile_eval --quick --n-envs 8 --steps 8   # tiny CPU check
+
+For each (envs, sampler) the program `bench_eval` times (`wpjax.evaluate.make_rollout`: Push-T
+with DP-T at the paper's size in the loop, policy called every 8 control steps) is compiled,
+warmed up, then run once under `jax.profiler.trace` (`experiments.profiling` says how kernels
+are attributed). The rollout runs its policy calls under the name scope `policy` and its env
+steps under `env`; reset and bookkeeping are "other". Kernel time is summed:
+
+  * by part: policy, env, other;
+  * by module: inside the policy, the network's Flax modules (`--depth` names, repeated
+    layers merged as `layer_*`; the sampler's own arithmetic and noise are "(sampler)");
+    inside the env, the MJX stage (`forward/solve`, `forward/fwd_position`, ...; the env's
+    own code around `mjx.forward` is "(env step)");
+  * by primitive (the op: `dot_general`, `reduce_sum`, ...).
+
+Times are ms per control step of all envs (kernel sums; kernels on different streams may
+overlap). Command buffers are turned off as in `profile_train` (`--command-buffers` keeps
+them), so the traced wall time is longer than `bench_eval`'s. Tables are printed and, with
+`--out`, saved as profile_eval.{md,json}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+from pathlib import Path
+
+import jax
+
+from envs import pusht as P
+from experiments.bench_eval import dp_policy
+from experiments.common import benchmark_main, sampler_arg
+from experiments.profiling import (
+    breakdown,
+    module_path,
+    op_names,
+    share_table,
+    traced_run,
+    without_command_buffers,
+)
+from wpjax.evaluate import make_rollout
+
+_STAGE = re.compile(r"^[a-z_]\w*$")
+_WRAPPERS = {"while", "body", "cond", "closed_call"}
+
+
+def rollout_keys(name: str | None, op: str, depth: int) -> dict[str, str]:
+    """{part, module, primitive} rows of one instruction (`name`: its name stack or None)."""
+    if name is None:
+        return {"part": "other", "module": "(no metadata)", "primitive": op.split(".")[0]}
+    parts = [p for p in name.split("/") if p]
+    module, primitive = module_path(name, depth, merge_indices=True)
+    if "policy" in parts[:-1]:
+        part = "policy"
+        if module == "(outside modules)":
+            module = "(sampler)"
+    elif "env" in parts[:-1]:
+        part = "env"
+        inner = parts[parts.index("env") + 1:-1]
+        stages = [p for p in inner if _STAGE.match(p) and p not in _WRAPPERS]
+        module = "env/" + ("/".join(stages[:depth]) or "(env step)")
+    else:
+        part, module = "other", "(reset, bookkeeping)"
+    return {"part": part, "module": module, "primitive": primitive}
+
+
+def profile_rollout(env, policy, params, *, n_envs: int, steps: int, depth: int,
+                    trace_dir: str | None) -> dict:
+    """Compile, warm up and trace one rollout of `steps` control steps; breakdowns per step."""
+    fn = make_rollout(env, policy, n_envs=n_envs, max_steps=steps, success_key=None)
+    prog = jax.jit(lambda p, k: fn(p, k))  # all Records returned: nothing is dead code
+    key = jax.random.PRNGKey(1)
+    jax.block_until_ready(prog(params, key))
+    names = op_names(prog.lower(params, key).compile().as_text())
+    wall, events = traced_run(lambda: prog(params, key), trace_dir)
+    b = breakdown(events, names, lambda n, op: rollout_keys(n, op, depth), scale=1e3 / steps)
+    return {"n_envs": n_envs, "steps": steps, "step_ms": 1e3 * wall / steps,
+            "kernel_ms_per_step": b["kernel"], "kernels_per_step": b["kernels"] / steps,
+            "unmapped_ms_per_step": b["unmapped"],
+            **{f"by_{k}": b[f"by_{k}"] for k in ("part", "module", "primitive")}}
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Profile every (n_envs, sampler) pair; returns {"device", "policy", "rows"}."""
+    if not args.command_buffers:
+        os.environ["XLA_FLAGS"] = without_command_buffers(os.environ.get("XLA_FLAGS", ""))
+    env = P.PushT()
+    rows, params = [], None
+    for sampler, n_steps in args.samplers:
+        policy, params = dp_policy(args.quick, sampler, n_steps, params)
+        for n in args.n_envs:
+            case = f"{sampler}-{n_steps}-{n}"
+            tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
+            r = profile_rollout(env, policy, params, n_envs=n, steps=args.steps,
+                                depth=args.depth, trace_dir=tdir)
+            r["sampler"] = f"{sampler}-{n_steps}"
+            rows.append(r)
+            pol = r["by_part"].get("policy", 0.0)
+            print(f"{n:6d} envs {r['sampler']:9s} step {r['step_ms']:.2f} ms wall, kernels "
+                  f"{r['kernel_ms_per_step']:.2f} ms ({100 * pol / r['kernel_ms_per_step']:.0f}% "
+                  f"policy)", flush=True)
+    dev = jax.devices()[0]
+    return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+            "policy": "DP-T quick" if args.quick else "DP-T paper (9M)",
+            "command_buffers": bool(args.command_buffers), "rows": rows}
+
+
+def to_markdown(result: dict, top: int = 14) -> str:
+    """Per (envs, sampler): a summary line and the part, module and primitive tables."""
+    lines = [f"Device {result['device']}, policy {result['policy']}", ""]
+    for r in result["rows"]:
+        tot = r["kernel_ms_per_step"]
+        lines += [f"### {r['n_envs']} envs, {r['sampler']}", "",
+                  f"per control step of all envs: {r['step_ms']:.3f} ms wall, kernels "
+                  f"{tot:.3f} ms summed ({r['kernels_per_step']:.0f} kernels); "
+                  f"{r['unmapped_ms_per_step']:.3f} ms without name metadata", ""]
+        for key in ("part", "module", "primitive"):
+            lines += share_table(key, r[f"by_{key}"], tot, "ms/step", top)
+    return "\n".join(lines)
+
+
+def parser() -> argparse.ArgumentParser:
+    """Command-line flags."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n-envs", type=int, nargs="+", default=[16384], dest="n_envs",
+                   help="parallel env counts (default 16384)")
+    p.add_argument("--samplers", type=sampler_arg, nargs="+", default=[("ddim", 10)],
+                   help="e.g. ddim-10 ddpm-100 (default ddim-10)")
+    p.add_argument("--steps", type=int, default=16,
+                   help="control steps in the traced rollout (default 16: two policy calls)")
+    p.add_argument("--quick", action="store_true", help="tiny DP-T instead of the paper's")
+    p.add_argument("--depth", type=int, default=3,
+                   help="module names kept in the by-module table (default 3)")
+    p.add_argument("--trace-dir", default=None,
+                   help="keep the raw traces here (one folder per case; default: a temp dir)")
+    p.add_argument("--command-buffers", action="store_true",
+                   help="keep XLA:GPU's command buffers (kernels inside them are not attributed)")
+    p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run, print and (with --out) save the tables."""
+    benchmark_main("profile_eval", parser, run, to_markdown, argv)
+
+
+if __name__ == "__main__":
+    main()
