@@ -10,7 +10,8 @@ and DDPM-100. Throughput does not depend on the weights, so the policy is freshl
 (on a few synthetic episodes for its normaliser). Times are the best of `--repeats` runs of
 `--steps` control steps after compilation; episodes/s = env steps/s / 300 (Push-T's episode).
 `--max-contacts all` times the env with all 34 contact rows in its solve (the default keeps
-the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md).
+the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md). `--precision BF16_BF16_F32` runs
+the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`).
 """
 
 from __future__ import annotations
@@ -23,22 +24,26 @@ import jax
 
 from envs import pusht as P
 from experiments.bench_train import synthetic_dataset
-from experiments.common import benchmark_main, sampler_arg
+from experiments.common import benchmark_main, precision_flag, sampler_arg
 from wpjax.algos import diffusion
 from wpjax.algos.base import Policy
 from wpjax.evaluate import throughput
 
 
-def dp_policy(quick: bool, sampler: str, steps: int,
-              params: dict | None = None) -> tuple[Policy, dict]:
+def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
+              precision: str | None = None) -> tuple[Policy, dict]:
     """DP-T (the paper's Push-T size, or the quick one) sampling with `sampler`-`steps`.
+
+    `precision`: the network's matmul algorithm at sampling time (`DiffusionConfig.
+    inference_precision`; None: JAX's default).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
     pass the first call's params to the next.
     """
     base = diffusion.quick() if quick else diffusion.pusht()
-    cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps)
+    cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
+                              inference_precision=precision)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
@@ -52,7 +57,7 @@ def run(args: argparse.Namespace) -> dict:
     rows = []
     params = None
     for sampler, steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, steps, params)
+        policy, params = dp_policy(args.quick, sampler, steps, params, args.precision)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
@@ -73,13 +78,15 @@ def run(args: argparse.Namespace) -> dict:
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": "DP-T quick" if args.quick else "DP-T paper (9M)",
-            "max_contacts": args.max_contacts, "rows": rows}
+            "max_contacts": args.max_contacts, "precision": args.precision, "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
     contacts = result.get("max_contacts") or "all"
-    lines = [f"Device {result['device']}, policy {result['policy']}, contact rows {contacts}", "",
+    prec = result.get("precision") or "default"
+    lines = [f"Device {result['device']}, policy {result['policy']} (matmuls {prec}), "
+             f"contact rows {contacts}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"
              " episodes/s (with policy) |", "|---|---|---|---|---|"]
     for r in result["rows"]:
@@ -109,6 +116,7 @@ def parser() -> argparse.ArgumentParser:
                    dest="max_contacts",
                    help=f"contact rows kept in the env's solve, or 'all' (default "
                         f"{P.MAX_CONTACTS}, the env's)")
+    precision_flag(p, "--precision")
     p.add_argument("--out", type=Path, default=None, help="folder for bench_eval.{md,json}")
     return p
 

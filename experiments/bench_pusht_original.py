@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.common import sampler_arg
+from experiments.common import precision_flag, sampler_arg
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
@@ -250,8 +250,10 @@ def run(args: argparse.Namespace) -> dict:
     for sampler, steps in args.dp_samplers:
         from experiments.bench_eval import dp_policy  # jax and the policy only for DP rows
 
-        policy, params = dp_policy(args.dp_quick, sampler, steps, params)
+        policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision)
         label = f"DP-T {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
+        if args.precision:
+            label += f" ({args.precision})"
         for n in args.dp_envs:
             row = run_dp(policy, params, label, n, args)
             rows.append(row)
@@ -327,6 +329,7 @@ def parser() -> argparse.ArgumentParser:
                    help="timed control steps per env of the DP rows (after one warm-up call)")
     p.add_argument("--dp-quick", action="store_true", dest="dp_quick",
                    help="tiny DP-T instead of the paper's (a quick check)")
+    precision_flag(p, "--dp-precision")
     p.add_argument("--obs-type", default="environment_state_agent_pos", dest="obs_type",
                    choices=["environment_state_agent_pos", "state"],
                    help="gym-pusht obs_type (default: T keypoints + agent, the low-dim input)")

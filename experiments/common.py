@@ -101,6 +101,14 @@ def sampler_arg(s: str) -> tuple[str, int]:
     return name, int(steps)
 
 
+def precision_flag(p: argparse.ArgumentParser, flag: str) -> None:
+    """Add `flag` (dest `precision`): a DP network's matmul algorithm at sampling time."""
+    p.add_argument(flag, default=None, dest="precision", metavar="PRESET",
+                   help="matmul algorithm of the policy network at sampling time, a "
+                        "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
+                        "own, TF32 on recent NVIDIA GPUs); changes the policy's numerics")
+
+
 def check_seeds(n: int) -> int:
     """Validate --seeds (>= 1)."""
     if n < 1:

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import jax
@@ -176,6 +177,37 @@ def test_diffusion_config_checks():
     p = diffusion.make_policy(diffusion.pusht())
     assert (p.obs_horizon, p.action_horizon, p.window, p.use_ema) == (2, 8, 16, True)
     assert (p.pad_before, p.pad_after) == (1, 7)
+
+
+def _dot_algorithms(stablehlo: str) -> tuple[int, int]:
+    """(dot_general ops, those with bf16 input rounding) in StableHLO text."""
+    dots = [ln for ln in stablehlo.splitlines() if "stablehlo.dot_general" in ln]
+    return len(dots), sum("lhs_precision_type = bf16" in ln for ln in dots)
+
+
+@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
+def test_inference_precision_reaches_every_sampling_matmul_only(trunk):
+    """BF16_BF16_F32 marks each matmul of `act` (the sampler's network calls), none of `loss`."""
+    with pytest.raises(ValueError, match="inference_precision"):
+        diffusion.DiffusionConfig(inference_precision="bf16")
+    ds = tiny_dataset()
+    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=4, n_obs_steps=2,
+                                    n_action_steps=2, num_inference_steps=3, sampler="ddim",
+                                    inference_precision="BF16_BF16_F32")
+    pol = diffusion.make_policy(cfg)
+    params = pol.init(jax.random.PRNGKey(0), ds)
+    o = jnp.asarray(ds.obs[:2])
+    act = jax.jit(lambda p, o: pol.act(p, o, key=jax.random.PRNGKey(1)))
+    n, bf16 = _dot_algorithms(act.lower(params, o).as_text())
+    assert n > 0 and bf16 == n
+    batch = data.Batch(obs=jnp.asarray(ds.obs[None, :4]), action=jnp.asarray(ds.action[None, :4]))
+    loss = jax.jit(lambda p, b: pol.loss(p, b, key=jax.random.PRNGKey(2))[0])
+    n, bf16 = _dot_algorithms(loss.lower(params, batch).as_text())
+    assert n > 0 and bf16 == 0
+    plain = diffusion.make_policy(dataclasses.replace(cfg, inference_precision=None))
+    n, bf16 = _dot_algorithms(jax.jit(lambda p, o: plain.act(p, o, key=jax.random.PRNGKey(1)))
+                              .lower(params, o).as_text())
+    assert n > 0 and bf16 == 0
 
 
 DIFF_TRUNKS = {

@@ -67,3 +67,12 @@ def test_bench_eval_max_contacts_flag():
     assert bench_eval.parser().parse_args([]).max_contacts == pusht.MAX_CONTACTS
     assert bench_eval.parser().parse_args(["--max-contacts", "all"]).max_contacts is None
     assert bench_eval.parser().parse_args(["--max-contacts", "10"]).max_contacts == 10
+
+
+def test_bench_eval_precision_reaches_the_policy():
+    assert bench_eval.parser().parse_args([]).precision is None
+    args = bench_eval.parser().parse_args(["--precision", "BF16_BF16_F32"])
+    policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, precision=args.precision)
+    assert policy.config.inference_precision == "BF16_BF16_F32"
+    with pytest.raises(ValueError, match="inference_precision"):
+        bench_eval.dp_policy(True, "ddim", 10, params={}, precision="fast")

@@ -8,10 +8,13 @@ MSE), + alpha * L_approx + beta * L_detail for the DP-Wavelet trunk.
 Inference: DDPM (fixed_small variance, clip_sample) or DDIM (eta configurable) over
 `num_inference_steps`, as diffusers' schedulers with `squaredcos_cap_v2` betas, inside
 `lax.scan`; executes predicted indices n_obs_steps-1 .. n_obs_steps-1+n_action_steps-1.
+`inference_precision` (e.g. "BF16_BF16_F32") sets the matmul algorithm of the network's
+calls at sampling time only: training and the loss keep JAX's default.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Callable
@@ -64,8 +67,20 @@ class DiffusionConfig:
     clip_sample_range: float = 1.0
     alpha: float = 0.1  # L_approx weight (wavelet trunk only)
     beta: float = 0.1  # L_detail weight
+    # matmul algorithm of the trunk at sampling time (a jax.lax.DotAlgorithmPreset name, e.g.
+    # "BF16_BF16_F32": bf16 inputs, f32 accumulation); None keeps JAX's default (TF32 on
+    # recent NVIDIA GPUs, float32 on CPU). Faster on tensor cores; changes the numerics.
+    # Convolutions have no algorithm presets: DP-Wavelet's conv_impl="conv" keeps them as is.
+    inference_precision: str | None = None
 
     def __post_init__(self) -> None:
+        if self.inference_precision is not None:
+            names = [a.name for a in jax.lax.DotAlgorithmPreset]
+            if self.inference_precision not in names:
+                raise ValueError(
+                    f"inference_precision must be None or one of {names}, "
+                    f"got {self.inference_precision!r}"
+                )
         if self.sampler not in ("ddpm", "ddim"):
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {self.sampler!r}")
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
@@ -237,6 +252,11 @@ def make_policy(config: DiffusionConfig) -> Policy:
     sched = make_schedule(config.num_train_timesteps)
     clip = config.clip_sample_range if config.clip_sample else None
 
+    def precision() -> contextlib.AbstractContextManager:
+        if config.inference_precision is None:
+            return contextlib.nullcontext()
+        return jax.default_matmul_precision(config.inference_precision)
+
     def trunk_for(obs_dim: int, a_dim: int):
         return build_trunk(config.trunk, action_dim=a_dim, obs_dim=obs_dim, horizon=h,
                            n_obs_steps=to)
@@ -280,7 +300,9 @@ def make_policy(config: DiffusionConfig) -> Policy:
         trunk = trunk_for(cond.shape[-1], a_dim)
 
         def eps_fn(x, t):
-            return trunk.apply(params["net"], x, jnp.full((1,), t), cond, deterministic=True)[0]
+            with precision():
+                return trunk.apply(params["net"], x, jnp.full((1,), t), cond,
+                                   deterministic=True)[0]
 
         x = sample(eps_fn, (1, h, a_dim), sched, key=key,
                    num_inference_steps=config.num_inference_steps, sampler=config.sampler,
