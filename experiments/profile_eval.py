@@ -46,7 +46,8 @@ from experiments.profiling import (
 from wpjax.evaluate import make_rollout
 
 _STAGE = re.compile(r"^[a-z_]\w*$")
-_WRAPPERS = {"while", "body", "cond", "closed_call"}
+# control flow and JAX-internal call names (jax 0.11 names a scan body `eval_jaxpr`)
+_WRAPPERS = {"while", "body", "cond", "closed_call", "eval_jaxpr"}
 
 
 def rollout_keys(name: str | None, op: str, depth: int) -> dict[str, str]:

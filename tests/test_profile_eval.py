@@ -39,6 +39,9 @@ def test_module_path(name: str, depth: int, merge: bool, expected: tuple[str, st
         ("jit(run)/while/body/closed_call/while/body/closed_call/env/vmap()/while/body/"
          "closed_call/forward/solve/while/body/mul",
          {"part": "env", "module": "env/forward/solve", "primitive": "mul"}),
+        ("jit(run)/while/body/closed_call/while/body/closed_call/env/eval_jaxpr/forward/"
+         "fwd_position/gather",
+         {"part": "env", "module": "env/forward/fwd_position", "primitive": "gather"}),
         ("jit(run)/while/body/closed_call/while/body/closed_call/env/vmap()/slice",
          {"part": "env", "module": "env/(env step)", "primitive": "slice"}),
         ("jit(run)/vmap(forward)/solve/while/body/mul",
