@@ -36,10 +36,12 @@ from envs import pusht as P
 from experiments.bench_eval import dp_policy
 from experiments.common import benchmark_main, sampler_arg
 from experiments.profiling import (
+    add_trace_flags,
     breakdown,
     module_path,
     op_names,
-    share_table,
+    row_markdown,
+    step_row,
     traced_run,
     without_command_buffers,
 )
@@ -80,10 +82,7 @@ def profile_rollout(env, policy, params, *, n_envs: int, steps: int, depth: int,
     names = op_names(prog.lower(params, key).compile().as_text())
     wall, events = traced_run(lambda: prog(params, key), trace_dir)
     b = breakdown(events, names, lambda n, op: rollout_keys(n, op, depth), scale=1e3 / steps)
-    return {"n_envs": n_envs, "steps": steps, "step_ms": 1e3 * wall / steps,
-            "kernel_ms_per_step": b["kernel"], "kernels_per_step": b["kernels"] / steps,
-            "unmapped_ms_per_step": b["unmapped"],
-            **{f"by_{k}": b[f"by_{k}"] for k in ("part", "module", "primitive")}}
+    return {"n_envs": n_envs, "steps": steps, **step_row(wall, b, steps)}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -112,16 +111,12 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def to_markdown(result: dict, top: int = 14) -> str:
-    """Per (envs, sampler): a summary line and the part, module and primitive tables."""
+    """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
+    and primitive tables."""
     lines = [f"Device {result['device']}, policy {result['policy']}", ""]
     for r in result["rows"]:
-        tot = r["kernel_ms_per_step"]
-        lines += [f"### {r['n_envs']} envs, {r['sampler']}", "",
-                  f"per control step of all envs: {r['step_ms']:.3f} ms wall, kernels "
-                  f"{tot:.3f} ms summed ({r['kernels_per_step']:.0f} kernels); "
-                  f"{r['unmapped_ms_per_step']:.3f} ms without name metadata", ""]
-        for key in ("part", "module", "primitive"):
-            lines += share_table(key, r[f"by_{key}"], tot, "ms/step", top)
+        lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,
+                              ("part", "module", "primitive"), top)
     return "\n".join(lines)
 
 
@@ -135,12 +130,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=16,
                    help="control steps in the traced rollout (default 16: two policy calls)")
     p.add_argument("--quick", action="store_true", help="tiny DP-T instead of the paper's")
-    p.add_argument("--depth", type=int, default=3,
-                   help="module names kept in the by-module table (default 3)")
-    p.add_argument("--trace-dir", default=None,
-                   help="keep the raw traces here (one folder per case; default: a temp dir)")
-    p.add_argument("--command-buffers", action="store_true",
-                   help="keep XLA:GPU's command buffers (kernels inside them are not attributed)")
+    add_trace_flags(p, "the rollout as bench_eval runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
     return p
 

@@ -38,10 +38,12 @@ from experiments.bench_train import selected_cases, synthetic_dataset, with_conv
 from experiments.common import benchmark_main
 from experiments.profiling import (
     NO_COMMAND_BUFFERS,
+    add_trace_flags,
     breakdown,
     module_path,
     op_names,
-    share_table,
+    row_markdown,
+    step_row,
     traced_run,
     without_command_buffers,
 )
@@ -85,12 +87,7 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
         return {"pass": p, "module": mod, "primitive": prim}
 
     b = breakdown(events, names, keys, scale=1e3 / chunk)
-    return {
-        "batch": train_cfg.batch_size, "chunk": chunk, "step_ms": 1e3 * wall / chunk,
-        "kernel_ms_per_step": b["kernel"], "kernels_per_step": b["kernels"] / chunk,
-        "unmapped_ms_per_step": b["unmapped"],
-        **{f"by_{k}": b[f"by_{k}"] for k in ("pass", "module", "primitive")},
-    }
+    return {"batch": train_cfg.batch_size, "chunk": chunk, **step_row(wall, b, chunk)}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -119,14 +116,9 @@ def to_markdown(result: dict, top: int = 12) -> str:
     """Per case: a summary line and the top entries by pass, module and primitive."""
     lines = [f"Device {result['device']}", ""]
     for r in result["rows"]:
-        tot = max(r["kernel_ms_per_step"], 1e-12)
         impl = f" [{r['conv_impl']} conv]" if r.get("conv_impl") else ""
-        lines += [f"### {r['group']} / {r['name']}{impl} (batch {r['batch']})", "",
-                  f"step {r['step_ms']:.2f} ms wall; kernels {r['kernel_ms_per_step']:.2f} ms "
-                  f"summed, {r['kernels_per_step']:.0f} kernels per step; "
-                  f"{r['unmapped_ms_per_step']:.3f} ms without name metadata", ""]
-        for key in ("pass", "module", "primitive"):
-            lines += share_table(key, r[f"by_{key}"], tot, "ms/step", top)
+        lines += row_markdown(f"{r['group']} / {r['name']}{impl} (batch {r['batch']})", r,
+                              ("pass", "module", "primitive"), top)
     return "\n".join(lines)
 
 
@@ -140,13 +132,7 @@ def parser() -> argparse.ArgumentParser:
                    help="subset of trunks: MinGPT WaveletNet DP-T DP-Wavelet")
     p.add_argument("--conv-impl", choices=["conv", "matmul"], default=None, dest="conv_impl",
                    help="dilated-conv implementation of the wavelet trunks (default: the presets')")
-    p.add_argument("--depth", type=int, default=3,
-                   help="module names kept in the by-module table (default 3)")
-    p.add_argument("--trace-dir", default=None,
-                   help="keep the raw traces here (one folder per case; default: a temp dir)")
-    p.add_argument("--command-buffers", action="store_true",
-                   help="keep XLA:GPU's command buffers (CUDA graphs): the step as bench_train "
-                        "runs it, but kernels inside them are not attributed")
+    add_trace_flags(p, "the step as bench_train runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_train.{md,json}")
     return p
 

@@ -14,6 +14,7 @@ them off (it must be set before the process's first computation).
 
 from __future__ import annotations
 
+import argparse
 import collections
 import glob
 import re
@@ -135,13 +136,40 @@ def breakdown(
     return out
 
 
-def share_table(title: str, rows: dict[str, float], total: float, unit: str,
-                top: int = 12) -> list[str]:
-    """Markdown lines of one breakdown table: row, time, share of `total`."""
-    lines = [f"| {title} | {unit} | share |", "|---|---|---|"]
-    for n, t in list(rows.items())[:top]:
-        lines.append(f"| {n} | {t:.3f} | {100 * t / max(total, 1e-12):.1f}% |")
-    return [*lines, ""]
+def step_row(wall: float, b: dict[str, Any], steps: int) -> dict[str, Any]:
+    """Row fields of a traced run of `steps` steps: wall ms per step, kernel totals and the
+    `by_<table>` dicts of `b` (a `breakdown` scaled to ms per step)."""
+    return {"step_ms": 1e3 * wall / steps, "kernel_ms_per_step": b["kernel"],
+            "kernels_per_step": b["kernels"] / steps, "unmapped_ms_per_step": b["unmapped"],
+            **{k: v for k, v in b.items() if k.startswith("by_")}}
+
+
+def row_markdown(title: str, row: dict[str, Any], tables: Sequence[str], top: int) -> list[str]:
+    """Markdown lines of one `step_row`: a heading, its summary line and each table (row, ms
+    per step, share of the summed kernel time)."""
+    tot = max(row["kernel_ms_per_step"], 1e-12)
+    lines = [f"### {title}", "",
+             f"step {row['step_ms']:.3f} ms wall; kernels {row['kernel_ms_per_step']:.3f} ms "
+             f"summed, {row['kernels_per_step']:.0f} kernels per step; "
+             f"{row['unmapped_ms_per_step']:.3f} ms without name metadata", ""]
+    for table in tables:
+        lines += [f"| {table} | ms/step | share |", "|---|---|---|"]
+        for n, t in list(row[f"by_{table}"].items())[:top]:
+            lines.append(f"| {n} | {t:.3f} | {100 * t / tot:.1f}% |")
+        lines.append("")
+    return lines
+
+
+def add_trace_flags(p: argparse.ArgumentParser, what: str) -> None:
+    """The profilers' shared flags: --depth, --trace-dir, --command-buffers (`what`: the
+    program as its benchmark runs it, for the help text)."""
+    p.add_argument("--depth", type=int, default=3,
+                   help="module names kept in the by-module table (default 3)")
+    p.add_argument("--trace-dir", default=None,
+                   help="keep the raw traces here (one folder per case; default: a temp dir)")
+    p.add_argument("--command-buffers", action="store_true",
+                   help=f"keep XLA:GPU's command buffers (CUDA graphs): {what}, but kernels "
+                        f"inside them are not attributed")
 
 
 def without_command_buffers(xla_flags: str) -> str:
