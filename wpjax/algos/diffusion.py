@@ -69,7 +69,8 @@ class DiffusionConfig:
     beta: float = 0.1  # L_detail weight
     # matmul algorithm of the trunk at sampling time (a jax.lax.DotAlgorithmPreset name, e.g.
     # "BF16_BF16_F32": bf16 inputs, f32 accumulation); None keeps JAX's default (TF32 on
-    # recent NVIDIA GPUs, float32 on CPU). Faster on tensor cores; changes the numerics.
+    # recent NVIDIA GPUs, float32 on CPU). Changes the numerics; pays only where big matmuls
+    # bound the sampling (DP-T on Push-T at 16,384 envs gained nothing on an H100: BENCHMARKS).
     # Convolutions have no algorithm presets: DP-Wavelet's conv_impl="conv" keeps them as is.
     inference_precision: str | None = None
 
