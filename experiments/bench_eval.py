@@ -6,8 +6,9 @@
 For each number of parallel envs: env steps/s of the bare env (vmapped `step` under
 `lax.scan`), and of the full evaluation program (`wpjax.evaluate`, policy called every
 `n_action_steps`) with DP-T at the paper's size (9M params, horizon 16) sampling with DDIM-10
-and DDPM-100. Throughput does not depend on the weights, so the policy is freshly initialised
-(on a few synthetic episodes for its normaliser). Times are the best of `--repeats` runs of
+and DDPM-100 (`--trunk dp-wavelet`: the paper's DP-Wavelet instead). Throughput does not
+depend on the weights, so the policy is freshly initialised (on a few synthetic episodes for
+its normaliser). Times are the best of `--repeats` runs of
 `--steps` control steps after compilation; episodes/s = env steps/s / 300 (Push-T's episode).
 `--max-contacts all` times the env with all 34 contact rows in its solve (the default keeps
 the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md). `--precision BF16_BF16_F32` runs
@@ -24,15 +25,22 @@ import jax
 
 from envs import pusht as P
 from experiments.bench_train import synthetic_dataset
-from experiments.common import benchmark_main, precision_flag, sampler_arg
+from experiments.common import benchmark_main, precision_flag, sampler_arg, trunk_flag
 from wpjax.algos import diffusion
 from wpjax.algos.base import Policy
 from wpjax.evaluate import throughput
 
+# --trunk name -> (label, quick preset, paper preset) of the diffusion policy in the loop
+DP_TRUNKS = {
+    "dp-t": ("DP-T", diffusion.quick, diffusion.pusht),
+    "dp-wavelet": ("DP-Wavelet", diffusion.quick_wavelet, diffusion.pusht_wavelet),
+}
+
 
 def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
-              precision: str | None = None) -> tuple[Policy, dict]:
-    """DP-T (the paper's Push-T size, or the quick one) sampling with `sampler`-`steps`.
+              precision: str | None = None, trunk: str = "dp-t") -> tuple[Policy, dict]:
+    """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
+    sampling with `sampler`-`steps`.
 
     `precision`: the network's matmul algorithm at sampling time (`DiffusionConfig.
     inference_precision`; None: JAX's default).
@@ -41,7 +49,10 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     given: throughput does not depend on the weights, and the samplers share one network, so
     pass the first call's params to the next.
     """
-    base = diffusion.quick() if quick else diffusion.pusht()
+    if trunk not in DP_TRUNKS:
+        raise ValueError(f"trunk must be one of {sorted(DP_TRUNKS)}, got {trunk!r}")
+    _, quick_cfg, paper_cfg = DP_TRUNKS[trunk]
+    base = quick_cfg() if quick else paper_cfg()
     cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
                               inference_precision=precision)
     policy = diffusion.make_policy(cfg)
@@ -51,13 +62,21 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     return policy, params
 
 
+def dp_label(trunk: str, quick: bool, params: dict) -> str:
+    """'DP-T paper (9.0M)'-style name of `dp_policy`'s network (parameter count from params)."""
+    n = sum(x.size for x in jax.tree.leaves(params["net"]))
+    size = f"{n / 1e6:.1f}M" if n >= 100_000 else f"{n / 1e3:.1f}k"
+    return f"{DP_TRUNKS[trunk][0]} {'quick' if quick else 'paper'} ({size})"
+
+
 def run(args: argparse.Namespace) -> dict:
     """Measure every (n_envs, sampler) pair; returns {"device", "rows"}."""
     env = P.PushT(max_contacts=args.max_contacts)
     rows = []
     params = None
     for sampler, steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, steps, params, args.precision)
+        policy, params = dp_policy(args.quick, sampler, steps, params, args.precision,
+                                   args.trunk)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
@@ -77,7 +96,7 @@ def run(args: argparse.Namespace) -> dict:
                   f"({row['episodes_per_s_with_policy']:.1f} episodes/s)", flush=True)
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-            "policy": "DP-T quick" if args.quick else "DP-T paper (9M)",
+            "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, "precision": args.precision, "rows": rows}
 
 
@@ -111,11 +130,12 @@ def parser() -> argparse.ArgumentParser:
                    help="skip DDPM (>10 steps) above this many envs (default 4096)")
     p.add_argument("--steps", type=int, default=100, help="control steps per timed run")
     p.add_argument("--repeats", type=int, default=2, help="timed runs (best is kept)")
-    p.add_argument("--quick", action="store_true", help="tiny DP-T instead of the paper's")
     p.add_argument("--max-contacts", type=_max_contacts, default=P.MAX_CONTACTS,
                    dest="max_contacts",
                    help=f"contact rows kept in the env's solve, or 'all' (default "
                         f"{P.MAX_CONTACTS}, the env's)")
+    p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
+    trunk_flag(p, "--trunk")
     precision_flag(p, "--precision")
     p.add_argument("--out", type=Path, default=None, help="folder for bench_eval.{md,json}")
     return p

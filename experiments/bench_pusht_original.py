@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.common import precision_flag, sampler_arg
+from experiments.common import precision_flag, sampler_arg, trunk_flag
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
@@ -248,10 +248,12 @@ def run(args: argparse.Namespace) -> dict:
                   f"steps/s per process, success {row['success_rate']:.2f})", flush=True)
     params = None
     for sampler, steps in args.dp_samplers:
-        from experiments.bench_eval import dp_policy  # jax and the policy only for DP rows
+        from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
-        policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision)
-        label = f"DP-T {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
+        policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision,
+                                   args.trunk)
+        name = DP_TRUNKS[args.trunk][0]
+        label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
         if args.precision:
             label += f" ({args.precision})"
         for n in args.dp_envs:
@@ -329,6 +331,7 @@ def parser() -> argparse.ArgumentParser:
                    help="timed control steps per env of the DP rows (after one warm-up call)")
     p.add_argument("--dp-quick", action="store_true", dest="dp_quick",
                    help="tiny DP-T instead of the paper's (a quick check)")
+    trunk_flag(p, "--dp-trunk")
     precision_flag(p, "--dp-precision")
     p.add_argument("--obs-type", default="environment_state_agent_pos", dest="obs_type",
                    choices=["environment_state_agent_pos", "state"],

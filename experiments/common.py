@@ -109,6 +109,14 @@ def precision_flag(p: argparse.ArgumentParser, flag: str) -> None:
                         "own, TF32 on recent NVIDIA GPUs); changes the policy's numerics")
 
 
+def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:
+    """Add `flag` (dest `trunk`): which diffusion policy the throughput benchmarks put in
+    the loop (`experiments.bench_eval.DP_TRUNKS`)."""
+    p.add_argument(flag, choices=["dp-t", "dp-wavelet"], default="dp-t", dest="trunk",
+                   help="diffusion policy in the loop: DP-T (default) or DP-Wavelet, each at "
+                        "the paper's Push-T size (or the quick one)")
+
+
 def check_seeds(n: int) -> int:
     """Validate --seeds (>= 1)."""
     if n < 1:

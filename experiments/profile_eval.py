@@ -5,7 +5,8 @@
     python -m experiments.profile_eval --quick --n-envs 8 --steps 8   # tiny CPU check
 
 For each (envs, sampler) the program `bench_eval` times (`wpjax.evaluate.make_rollout`: Push-T
-with DP-T at the paper's size in the loop, policy called every 8 control steps) is compiled,
+with DP-T, or with `--trunk dp-wavelet` DP-Wavelet, at the paper's size in the loop, policy
+called every 8 control steps) is compiled,
 warmed up, then run once under `jax.profiler.trace` (`experiments.profiling` says how kernels
 are attributed). The rollout runs its policy calls under the name scope `policy` and its env
 steps under `env`; reset and bookkeeping are "other". Kernel time is summed:
@@ -33,8 +34,8 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
-from experiments.bench_eval import dp_policy
-from experiments.common import benchmark_main, sampler_arg
+from experiments.bench_eval import dp_label, dp_policy
+from experiments.common import benchmark_main, precision_flag, sampler_arg, trunk_flag
 from experiments.profiling import (
     add_trace_flags,
     breakdown,
@@ -92,7 +93,8 @@ def run(args: argparse.Namespace) -> dict:
     env = P.PushT()
     rows, params = [], None
     for sampler, n_steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, n_steps, params)
+        policy, params = dp_policy(args.quick, sampler, n_steps, params, args.precision,
+                                   args.trunk)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
@@ -106,14 +108,16 @@ def run(args: argparse.Namespace) -> dict:
                   f"policy)", flush=True)
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-            "policy": "DP-T quick" if args.quick else "DP-T paper (9M)",
+            "policy": dp_label(args.trunk, args.quick, params),
+            "precision": args.precision,
             "command_buffers": bool(args.command_buffers), "rows": rows}
 
 
 def to_markdown(result: dict, top: int = 14) -> str:
     """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
     and primitive tables."""
-    lines = [f"Device {result['device']}, policy {result['policy']}", ""]
+    prec = result.get("precision") or "default"
+    lines = [f"Device {result['device']}, policy {result['policy']} (matmuls {prec})", ""]
     for r in result["rows"]:
         lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,
                               ("part", "module", "primitive"), top)
@@ -129,7 +133,9 @@ def parser() -> argparse.ArgumentParser:
                    help="e.g. ddim-10 ddpm-100 (default ddim-10)")
     p.add_argument("--steps", type=int, default=16,
                    help="control steps in the traced rollout (default 16: two policy calls)")
-    p.add_argument("--quick", action="store_true", help="tiny DP-T instead of the paper's")
+    p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
+    trunk_flag(p, "--trunk")
+    precision_flag(p, "--precision")
     add_trace_flags(p, "the rollout as bench_eval runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
     return p

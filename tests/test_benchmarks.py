@@ -76,3 +76,16 @@ def test_bench_eval_precision_reaches_the_policy():
     assert policy.config.inference_precision == "BF16_BF16_F32"
     with pytest.raises(ValueError, match="inference_precision"):
         bench_eval.dp_policy(True, "ddim", 10, params={}, precision="fast")
+
+
+def test_bench_eval_trunk_picks_the_policy_in_the_loop():
+    from wpjax.nn import DPWaveletConfig, TDiffConfig
+
+    assert bench_eval.parser().parse_args([]).trunk == "dp-t"
+    pol, params = bench_eval.dp_policy(True, "ddim", 10, trunk="dp-wavelet")
+    assert isinstance(pol.config.trunk, DPWaveletConfig)
+    assert bench_eval.dp_label("dp-wavelet", True, params).startswith("DP-Wavelet quick (")
+    pol, params = bench_eval.dp_policy(True, "ddpm", 100)
+    assert isinstance(pol.config.trunk, TDiffConfig) and pol.config.sampler == "ddpm"
+    with pytest.raises(ValueError, match="trunk"):
+        bench_eval.dp_policy(True, "ddim", 10, params={}, trunk="bet")
