@@ -27,7 +27,6 @@ them), so the traced wall time is longer than `bench_eval`'s. Tables are printed
 from __future__ import annotations
 
 import argparse
-import os
 import re
 from pathlib import Path
 
@@ -39,12 +38,12 @@ from experiments.common import benchmark_main, precision_flag, sampler_arg, trun
 from experiments.profiling import (
     add_trace_flags,
     breakdown,
+    keep_command_buffers,
     module_path,
     op_names,
     row_markdown,
     step_row,
     traced_run,
-    without_command_buffers,
 )
 from wpjax.evaluate import make_rollout
 
@@ -77,10 +76,12 @@ def profile_rollout(env, policy, params, *, n_envs: int, steps: int, depth: int,
                     trace_dir: str | None) -> dict:
     """Compile, warm up and trace one rollout of `steps` control steps; breakdowns per step."""
     fn = make_rollout(env, policy, n_envs=n_envs, max_steps=steps, success_key=None)
-    prog = jax.jit(lambda p, k: fn(p, k))  # all Records returned: nothing is dead code
     key = jax.random.PRNGKey(1)
-    jax.block_until_ready(prog(params, key))
-    names = op_names(prog.lower(params, key).compile().as_text())
+    # compiled once; the executable that runs is the one whose optimised HLO names its kernels
+    # (all Records are returned, so nothing is dead code)
+    prog = jax.jit(lambda p, k: fn(p, k)).lower(params, key).compile()
+    names = op_names(prog.as_text())
+    jax.block_until_ready(prog(params, key))  # warm-up
     wall, events = traced_run(lambda: prog(params, key), trace_dir)
     b = breakdown(events, names, lambda n, op: rollout_keys(n, op, depth), scale=1e3 / steps)
     return {"n_envs": n_envs, "steps": steps, **step_row(wall, b, steps)}
@@ -88,8 +89,7 @@ def profile_rollout(env, policy, params, *, n_envs: int, steps: int, depth: int,
 
 def run(args: argparse.Namespace) -> dict:
     """Profile every (n_envs, sampler) pair; returns {"device", "policy", "rows"}."""
-    if not args.command_buffers:
-        os.environ["XLA_FLAGS"] = without_command_buffers(os.environ.get("XLA_FLAGS", ""))
+    keep_command_buffers(args.command_buffers)
     env = P.PushT()
     rows, params = [], None
     for sampler, n_steps in args.samplers:

@@ -28,7 +28,6 @@ printed and, with `--out`, saved as profile_train.{md,json} (the raw trace stays
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import jax
@@ -40,6 +39,7 @@ from experiments.profiling import (
     NO_COMMAND_BUFFERS,
     add_trace_flags,
     breakdown,
+    keep_command_buffers,
     module_path,
     op_names,
     row_markdown,
@@ -92,9 +92,7 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
 
 def run(args: argparse.Namespace) -> dict:
     """Profile every selected case; returns {"device", "rows"}."""
-    if not args.command_buffers:
-        # read when the GPU backend starts, i.e. before the process's first computation
-        os.environ["XLA_FLAGS"] = without_command_buffers(os.environ.get("XLA_FLAGS", ""))
+    keep_command_buffers(args.command_buffers)
     rows = []
     for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
         tdir = str(Path(args.trace_dir) / name) if args.trace_dir else None

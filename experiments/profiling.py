@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
+import os
 import re
 import tempfile
 import time
@@ -170,6 +171,13 @@ def add_trace_flags(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--command-buffers", action="store_true",
                    help=f"keep XLA:GPU's command buffers (CUDA graphs): {what}, but kernels "
                         f"inside them are not attributed")
+
+
+def keep_command_buffers(keep: bool) -> None:
+    """Unless `keep`, turn XLA:GPU's command buffers off for this process (XLA_FLAGS is read
+    when the GPU backend starts, so call this before the process's first computation)."""
+    if not keep:
+        os.environ["XLA_FLAGS"] = without_command_buffers(os.environ.get("XLA_FLAGS", ""))
 
 
 def without_command_buffers(xla_flags: str) -> str:

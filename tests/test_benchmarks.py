@@ -82,6 +82,8 @@ def test_bench_eval_trunk_picks_the_policy_in_the_loop():
     from wpjax.nn import DPWaveletConfig, TDiffConfig
 
     assert bench_eval.parser().parse_args([]).trunk == "dp-t"
+    flag = next(a for a in bench_eval.parser()._actions if a.dest == "trunk")
+    assert sorted(flag.choices) == sorted(bench_eval.DP_TRUNKS)  # the flag offers every trunk
     pol, params = bench_eval.dp_policy(True, "ddim", 10, trunk="dp-wavelet")
     assert isinstance(pol.config.trunk, DPWaveletConfig)
     assert bench_eval.dp_label("dp-wavelet", True, params).startswith("DP-Wavelet quick (")
