@@ -12,7 +12,8 @@ its normaliser). Times are the best of `--repeats` runs of
 `--steps` control steps after compilation; episodes/s = env steps/s / 300 (Push-T's episode).
 `--max-contacts all` times the env with all 34 contact rows in its solve (the default keeps
 the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md). `--precision BF16_BF16_F32` runs
-the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`).
+the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`); `--dtype
+bfloat16` runs the whole network in bf16 at sampling time (`DiffusionConfig.inference_dtype`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,13 @@ import jax
 
 from envs import pusht as P
 from experiments.bench_train import synthetic_dataset
-from experiments.common import benchmark_main, precision_flag, sampler_arg, trunk_flag
+from experiments.common import (
+    benchmark_main,
+    numerics_flags,
+    numerics_label,
+    sampler_arg,
+    trunk_flag,
+)
 from wpjax.algos import diffusion
 from wpjax.algos.base import Policy
 from wpjax.evaluate import throughput
@@ -38,12 +45,13 @@ DP_TRUNKS = {
 
 
 def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
-              precision: str | None = None, trunk: str = "dp-t") -> tuple[Policy, dict]:
+              precision: str | None = None, trunk: str = "dp-t",
+              dtype: str | None = None) -> tuple[Policy, dict]:
     """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
     sampling with `sampler`-`steps`.
 
-    `precision`: the network's matmul algorithm at sampling time (`DiffusionConfig.
-    inference_precision`; None: JAX's default).
+    `precision`, `dtype`: the network's matmul algorithm and compute dtype at sampling time
+    (`DiffusionConfig.inference_precision` and `inference_dtype`; None: JAX's default, float32).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -54,7 +62,7 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     _, quick_cfg, paper_cfg = DP_TRUNKS[trunk]
     base = quick_cfg() if quick else paper_cfg()
     cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
-                              inference_precision=precision)
+                              inference_precision=precision, inference_dtype=dtype)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
@@ -76,7 +84,7 @@ def run(args: argparse.Namespace) -> dict:
     params = None
     for sampler, steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, steps, params, args.precision,
-                                   args.trunk)
+                                   args.trunk, args.dtype)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
@@ -97,14 +105,15 @@ def run(args: argparse.Namespace) -> dict:
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": dp_label(args.trunk, args.quick, params),
-            "max_contacts": args.max_contacts, "precision": args.precision, "rows": rows}
+            "max_contacts": args.max_contacts, "precision": args.precision, "dtype": args.dtype,
+            "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
     contacts = result.get("max_contacts") or "all"
-    prec = result.get("precision") or "default"
-    lines = [f"Device {result['device']}, policy {result['policy']} (matmuls {prec}), "
+    numerics = numerics_label(result.get("precision"), result.get("dtype"))
+    lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), "
              f"contact rows {contacts}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"
              " episodes/s (with policy) |", "|---|---|---|---|---|"]
@@ -136,7 +145,7 @@ def parser() -> argparse.ArgumentParser:
                         f"{P.MAX_CONTACTS}, the env's)")
     p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
     trunk_flag(p, "--trunk")
-    precision_flag(p, "--precision")
+    numerics_flags(p)
     p.add_argument("--out", type=Path, default=None, help="folder for bench_eval.{md,json}")
     return p
 

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.common import precision_flag, sampler_arg, trunk_flag
+from experiments.common import numerics_flags, sampler_arg, trunk_flag
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
@@ -251,11 +251,12 @@ def run(args: argparse.Namespace) -> dict:
         from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision,
-                                   args.trunk)
+                                   args.trunk, args.dtype)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
-        if args.precision:
-            label += f" ({args.precision})"
+        extras = [x for x in (args.precision, args.dtype) if x]
+        if extras:
+            label += f" ({', '.join(extras)})"
         for n in args.dp_envs:
             row = run_dp(policy, params, label, n, args)
             rows.append(row)
@@ -332,7 +333,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--dp-quick", action="store_true", dest="dp_quick",
                    help="tiny DP-T instead of the paper's (a quick check)")
     trunk_flag(p, "--dp-trunk")
-    precision_flag(p, "--dp-precision")
+    numerics_flags(p, "--dp-")
     p.add_argument("--obs-type", default="environment_state_agent_pos", dest="obs_type",
                    choices=["environment_state_agent_pos", "state"],
                    help="gym-pusht obs_type (default: T keypoints + agent, the low-dim input)")

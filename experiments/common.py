@@ -101,12 +101,23 @@ def sampler_arg(s: str) -> tuple[str, int]:
     return name, int(steps)
 
 
-def precision_flag(p: argparse.ArgumentParser, flag: str) -> None:
-    """Add `flag` (dest `precision`): a DP network's matmul algorithm at sampling time."""
-    p.add_argument(flag, default=None, dest="precision", metavar="PRESET",
+def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
+    """Add `{prefix}precision` and `{prefix}dtype` (dests `precision`, `dtype`): a DP
+    network's matmul algorithm and compute dtype at sampling time."""
+    p.add_argument(f"{prefix}precision", default=None, dest="precision", metavar="PRESET",
                    help="matmul algorithm of the policy network at sampling time, a "
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
                         "own, TF32 on recent NVIDIA GPUs); changes the policy's numerics")
+    p.add_argument(f"{prefix}dtype", default=None, dest="dtype", metavar="DTYPE",
+                   choices=["float32", "bfloat16", "float16"],  # diffusion.INFERENCE_DTYPES
+                   help="compute dtype of the policy network at sampling time, e.g. bfloat16 "
+                        "(DiffusionConfig.inference_dtype; default float32); changes the "
+                        "policy's numerics")
+
+
+def numerics_label(precision: str | None, dtype: str | None) -> str:
+    """'matmuls default, float32'-style words for a DP network's sampling numerics."""
+    return f"matmuls {precision or 'default'}, {dtype or 'float32'}"
 
 
 def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:

@@ -34,7 +34,13 @@ import jax
 
 from envs import pusht as P
 from experiments.bench_eval import dp_label, dp_policy
-from experiments.common import benchmark_main, precision_flag, sampler_arg, trunk_flag
+from experiments.common import (
+    benchmark_main,
+    numerics_flags,
+    numerics_label,
+    sampler_arg,
+    trunk_flag,
+)
 from experiments.profiling import (
     add_trace_flags,
     breakdown,
@@ -94,7 +100,7 @@ def run(args: argparse.Namespace) -> dict:
     rows, params = [], None
     for sampler, n_steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, n_steps, params, args.precision,
-                                   args.trunk)
+                                   args.trunk, args.dtype)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
@@ -109,15 +115,15 @@ def run(args: argparse.Namespace) -> dict:
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": dp_label(args.trunk, args.quick, params),
-            "precision": args.precision,
+            "precision": args.precision, "dtype": args.dtype,
             "command_buffers": bool(args.command_buffers), "rows": rows}
 
 
 def to_markdown(result: dict, top: int = 14) -> str:
     """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
     and primitive tables."""
-    prec = result.get("precision") or "default"
-    lines = [f"Device {result['device']}, policy {result['policy']} (matmuls {prec})", ""]
+    numerics = numerics_label(result.get("precision"), result.get("dtype"))
+    lines = [f"Device {result['device']}, policy {result['policy']} ({numerics})", ""]
     for r in result["rows"]:
         lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,
                               ("part", "module", "primitive"), top)
@@ -135,7 +141,7 @@ def parser() -> argparse.ArgumentParser:
                    help="control steps in the traced rollout (default 16: two policy calls)")
     p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
     trunk_flag(p, "--trunk")
-    precision_flag(p, "--precision")
+    numerics_flags(p)
     add_trace_flags(p, "the rollout as bench_eval runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
     return p

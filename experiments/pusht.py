@@ -58,6 +58,7 @@ class PushTPreset:
     n_protocol: int = 50  # the original protocol's starts per seed
     eval_sampler: str = "ddim"
     eval_steps: int = 10
+    eval_dtype: str | None = None  # DiffusionConfig.inference_dtype of the evaluation (None: f32)
     expert_batch: int = 32
     n_record: int = 4
 
@@ -259,7 +260,14 @@ def draw_pusht(ax: Any, state5: np.ndarray) -> None:
 
 def _eval_policy(cfg: diffusion.DiffusionConfig, preset: PushTPreset):
     return diffusion.make_policy(dataclasses.replace(
-        cfg, sampler=preset.eval_sampler, num_inference_steps=preset.eval_steps))
+        cfg, sampler=preset.eval_sampler, num_inference_steps=preset.eval_steps,
+        inference_dtype=preset.eval_dtype))
+
+
+def _sampler_name(preset: PushTPreset) -> str:
+    """'ddim-10' or, with an evaluation dtype, 'ddim-10 bfloat16' (also eval.npz's key)."""
+    name = f"{preset.eval_sampler}-{preset.eval_steps}"
+    return f"{name} {preset.eval_dtype}" if preset.eval_dtype else name
 
 
 def run(args: argparse.Namespace) -> Path:
@@ -274,6 +282,8 @@ def run(args: argparse.Namespace) -> Path:
     if args.eval_sampler is not None:
         preset = dataclasses.replace(preset, eval_sampler=args.eval_sampler[0],
                                      eval_steps=args.eval_sampler[1])
+    if args.eval_dtype is not None:
+        preset = dataclasses.replace(preset, eval_dtype=args.eval_dtype)
     methods = args.methods or [m for m, _ in preset.policies]
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
@@ -302,7 +312,7 @@ def run(args: argparse.Namespace) -> Path:
         mdir = run_dir / method
         curves[METHOD_NAMES[method]] = mdir / "metrics.jsonl"
         meta = dict(n_envs=n_envs, seeds=seeds, steps=preset.train.steps,
-                    sampler=f"{preset.eval_sampler}-{preset.eval_steps}")
+                    sampler=_sampler_name(preset))
         res = load_eval(mdir / "eval.npz", **meta) if args.resume else None
         if res is not None:
             print(f"{METHOD_NAMES[method]}: evaluated before, reusing {mdir / 'eval.npz'}",
@@ -321,7 +331,7 @@ def run(args: argparse.Namespace) -> Path:
             return run_dir
         params = fr.trainer.eval_params(fr.states)
         print(f"evaluating {METHOD_NAMES[method]} on {n_envs} + {preset.n_protocol} envs "
-              f"x {len(seeds)} seeds ({preset.eval_sampler}-{preset.eval_steps}) ...", flush=True)
+              f"x {len(seeds)} seeds ({_sampler_name(preset)}) ...", flush=True)
         t_eval = time.time()
         res = evaluate_method(env, _eval_policy(cfg, preset), params, preset, n_envs=n_envs,
                               key=jax.random.PRNGKey(args.eval_seed))
@@ -400,6 +410,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-sampler", type=common.sampler_arg, default=None, dest="eval_sampler",
                    help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
                         "paper: ddpm-100, DP's)")
+    p.add_argument("--eval-dtype", choices=["float32", "bfloat16"], default=None,
+                   dest="eval_dtype",
+                   help="compute dtype of the policy network while evaluating (default "
+                        "float32; bfloat16 samples faster on a GPU and changes the numerics, "
+                        "docs/performance.md); with --resume only the evaluation reruns")
     return p
 
 

@@ -233,6 +233,41 @@ def test_diffusion_overfits_and_acts(trunk):
     assert np.all(np.asarray(a) >= lo - 0.05 * span) and np.all(np.asarray(a) <= hi + 0.05 * span)
     if trunk == "wavelet":
         assert m["detail"][-1] > 0
+    # the trained network sampled in bf16 (same weights, same keys) stays on float32's actions
+    bf16 = diffusion.make_policy(dataclasses.replace(cfg, inference_dtype="bfloat16"))
+    b = check_act(bf16, tr.eval_params(st), ds)
+    assert b.dtype == jnp.float32
+    err = np.abs(np.asarray(b) - np.asarray(a)).max(axis=(0, 1))
+    assert np.all(err < 0.03 * span) and np.any(err > 0), (err, span)  # measured 0.5-1%
+
+
+def _dot_dtypes(stablehlo: str) -> tuple[int, int]:
+    """(dot_general ops, those whose operands are bf16) in StableHLO text."""
+    dots = [ln.split(":")[-1] for ln in stablehlo.splitlines() if "stablehlo.dot_general" in ln]
+    return len(dots), sum(ln.split("->")[0].count("bf16") == 2 for ln in dots)
+
+
+@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
+def test_inference_dtype_runs_every_sampling_matmul_in_bf16_only(trunk):
+    """inference_dtype='bfloat16': each matmul of `act` takes bf16 operands (no float32
+    promotion anywhere in the network), `loss` keeps float32, actions come back float32."""
+    with pytest.raises(ValueError, match="inference_dtype"):
+        diffusion.DiffusionConfig(inference_dtype="bf16")
+    ds = tiny_dataset()
+    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=4, n_obs_steps=2,
+                                    n_action_steps=2, num_inference_steps=3, sampler="ddim",
+                                    inference_dtype="bfloat16")
+    pol = diffusion.make_policy(cfg)
+    params = pol.init(jax.random.PRNGKey(0), ds)
+    o = jnp.asarray(ds.obs[:2])
+    act = jax.jit(lambda p, o: pol.act(p, o, key=jax.random.PRNGKey(1)))
+    n, bf16 = _dot_dtypes(act.lower(params, o).as_text())
+    assert n > 0 and bf16 == n
+    assert act(params, o).dtype == jnp.float32
+    batch = data.Batch(obs=jnp.asarray(ds.obs[None, :4]), action=jnp.asarray(ds.action[None, :4]))
+    loss = jax.jit(lambda p, b: pol.loss(p, b, key=jax.random.PRNGKey(2))[0])
+    n, bf16 = _dot_dtypes(loss.lower(params, batch).as_text())
+    assert n > 0 and bf16 == 0
 
 
 # ----------------------------------------------------------------------------- VQ-BeT

@@ -5,7 +5,8 @@ import json
 
 import pytest
 
-from experiments import bench_eval, bench_lifting, bench_train
+from experiments import bench_eval, bench_lifting, bench_train, common
+from wpjax.algos import diffusion
 
 
 @pytest.mark.parametrize("module", [bench_lifting, bench_train, bench_eval])
@@ -53,7 +54,7 @@ def test_bench_train_compile_only_compiles_without_running():
 
 
 def test_with_conv_impl_touches_only_wavelet_trunks():
-    from wpjax.algos import bet, diffusion
+    from wpjax.algos import bet
 
     assert bench_train.with_conv_impl(bet.quick(), "matmul") == bet.quick()  # MinGPT: no convs
     cfg = bench_train.with_conv_impl(diffusion.quick_wavelet(), "matmul")
@@ -76,6 +77,21 @@ def test_bench_eval_precision_reaches_the_policy():
     assert policy.config.inference_precision == "BF16_BF16_F32"
     with pytest.raises(ValueError, match="inference_precision"):
         bench_eval.dp_policy(True, "ddim", 10, params={}, precision="fast")
+
+
+def test_numerics_flags_reach_the_policy():
+    from experiments import bench_pusht_original, profile_eval
+
+    assert bench_eval.parser().parse_args([]).dtype is None
+    for parser, flag in ((bench_eval.parser(), "--dtype"), (profile_eval.parser(), "--dtype"),
+                         (bench_pusht_original.parser(), "--dp-dtype")):
+        args = parser.parse_args([flag, "bfloat16"])
+        action = next(a for a in parser._actions if a.dest == "dtype")
+        assert sorted(action.choices) == sorted(d for d in diffusion.INFERENCE_DTYPES if d)
+        policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, dtype=args.dtype)
+        assert policy.config.inference_dtype == "bfloat16"
+    assert common.numerics_label(None, None) == "matmuls default, float32"
+    assert common.numerics_label("BF16_BF16_F32", "bfloat16") == "matmuls BF16_BF16_F32, bfloat16"
 
 
 def test_bench_eval_trunk_picks_the_policy_in_the_loop():

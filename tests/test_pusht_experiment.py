@@ -1,6 +1,7 @@
 """experiments.pusht end to end at a seconds scale: train, evaluate, and outputs that parse."""
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -62,6 +63,21 @@ def test_tiny_run_writes_tables_plots_and_parses(tmp_path):
                          sampler="ddim-2") is None
     assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=4,
                          sampler="ddim-2") is not None
+    # nor does an evaluation in another dtype (--eval-dtype): its sampler key differs
+    bf16 = dataclasses.replace(exp.tiny(), eval_dtype="bfloat16")
+    assert exp._sampler_name(bf16) == "ddim-2 bfloat16"
+    assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=4,
+                         sampler=exp._sampler_name(bf16)) is None
+
+
+def test_eval_dtype_flag_reaches_the_evaluated_policy():
+    assert exp.parser().parse_args([]).eval_dtype is None
+    assert exp.parser().parse_args(["--eval-dtype", "bfloat16"]).eval_dtype == "bfloat16"
+    preset = dataclasses.replace(exp.tiny(), eval_dtype="bfloat16")
+    policy = exp._eval_policy(preset.policy_config("dp_t"), preset)
+    assert policy.config.inference_dtype == "bfloat16"
+    assert policy.config.num_inference_steps == preset.eval_steps
+    assert exp._sampler_name(exp.tiny()) == "ddim-2"  # float32 keeps the old eval.npz key
 
 
 def test_protocol_starts_are_the_original_seeds():

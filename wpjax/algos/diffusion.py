@@ -9,7 +9,9 @@ Inference: DDPM (fixed_small variance, clip_sample) or DDIM (eta configurable) o
 `num_inference_steps`, as diffusers' schedulers with `squaredcos_cap_v2` betas, inside
 `lax.scan`; executes predicted indices n_obs_steps-1 .. n_obs_steps-1+n_action_steps-1.
 `inference_precision` (e.g. "BF16_BF16_F32") sets the matmul algorithm of the network's
-calls at sampling time only: training and the loss keep JAX's default.
+calls at sampling time only; `inference_dtype="bfloat16"` runs those calls wholly in bf16
+(parameters cast once per policy call, activations bf16, LayerNorm statistics in f32) while
+the sampler's own update stays float32. Training and the loss keep float32 and JAX's default.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from wpjax.nn import DPWaveletConfig, TDiffConfig
 
 __all__ = [
     "DiffusionConfig",
+    "INFERENCE_DTYPES",
     "Schedule",
     "make_schedule",
     "squaredcos_cap_v2",
@@ -49,6 +52,9 @@ __all__ = [
     "quick",
     "quick_wavelet",
 ]
+
+
+INFERENCE_DTYPES = (None, "float32", "bfloat16", "float16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,8 +79,18 @@ class DiffusionConfig:
     # bound the sampling (DP-T on Push-T at 16,384 envs gained nothing on an H100: BENCHMARKS).
     # Convolutions have no algorithm presets: DP-Wavelet's conv_impl="conv" keeps them as is.
     inference_precision: str | None = None
+    # compute dtype of the trunk at sampling time ("bfloat16"; None keeps float32): params are
+    # cast once per policy call, the network's inputs, activations and output are in that
+    # dtype, and the DDPM/DDIM update stays float32. Halves the memory traffic that bounds
+    # DP-T's sampling on a GPU (1.59x faster sampling at 16,384 envs on an H200: BENCHMARKS);
+    # changes the numerics (docs/performance.md has the check against float32).
+    inference_dtype: str | None = None
 
     def __post_init__(self) -> None:
+        if self.inference_dtype not in INFERENCE_DTYPES:
+            raise ValueError(
+                f"inference_dtype must be one of {INFERENCE_DTYPES}, got {self.inference_dtype!r}"
+            )
         if self.inference_precision is not None:
             names = [a.name for a in jax.lax.DotAlgorithmPreset]
             if self.inference_precision not in names:
@@ -299,11 +315,18 @@ def make_policy(config: DiffusionConfig) -> Policy:
         check_obs_history(obs_history, to, aux_p["obs_norm"].scale.shape[0])
         cond = aux_p["obs_norm"].normalize(obs_history)[None]
         trunk = trunk_for(cond.shape[-1], a_dim)
+        net = params["net"]
+        if config.inference_dtype is not None:
+            dt = jnp.dtype(config.inference_dtype)
+            net = jax.tree.map(lambda p: p.astype(dt) if jnp.issubdtype(p.dtype, jnp.floating)
+                               else p, net)
+            cond = cond.astype(dt)
 
         def eps_fn(x, t):
             with precision():
-                return trunk.apply(params["net"], x, jnp.full((1,), t), cond,
-                                   deterministic=True)[0]
+                eps = trunk.apply(net, x.astype(cond.dtype), jnp.full((1,), t), cond,
+                                  deterministic=True)[0]
+            return eps.astype(x.dtype)
 
         x = sample(eps_fn, (1, h, a_dim), sched, key=key,
                    num_inference_steps=config.num_inference_steps, sampler=config.sampler,

@@ -63,8 +63,10 @@ class ConditionEncoder(nn.Module):
     ) -> jax.Array:
         check_shape("cond", cond, (None, self.n_obs_steps, None), "(batch, n_obs_steps, obs_dim)")
         b = cond.shape[0]
+        obs_tok = dense(self.n_emb, name="cond_obs_emb")(cond)
         t_tok = sinusoidal_embedding(broadcast_timestep(timestep, b), self.n_emb)[:, None]
-        tokens = jnp.concatenate([t_tok, dense(self.n_emb, name="cond_obs_emb")(cond)], axis=1)
+        # in the network's compute dtype (float32, or bf16 at sampling time), never promoting
+        tokens = jnp.concatenate([t_tok.astype(obs_tok.dtype), obs_tok], axis=1)
         pos = self.param(
             "cond_pos_emb", nn.initializers.normal(INIT_STD), (1 + self.n_obs_steps, self.n_emb)
         )
