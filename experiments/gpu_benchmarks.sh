@@ -4,7 +4,7 @@
 #
 #   bash experiments/gpu_benchmarks.sh OUT_DIR [PROCESSES]
 #
-# Writes OUT_DIR/{convimpl-s1,convimpl-s3,torch,eval,prof-eval,orig,origdp,lift,prof,
+# Writes OUT_DIR/{convimpl-s1,convimpl-s3,torch,eval,eval-bf16,prof-eval,orig,origdp,lift,prof,
 # eval-all-contacts,torch-compile,eval-dp-wavelet,origdp-wavelet}/ (Markdown + JSON of
 # each script) and OUT_DIR/log-*.txt. Needs torch, einops and the git-ignored .official/
 # checkout for the PyTorch side, gym-pusht for the original env (docs/performance.md says how
@@ -19,9 +19,9 @@ set -uo pipefail
 out=${1:?usage: gpu_benchmarks.sh OUT_DIR [PROCESSES]}
 procs=${2:-$(nproc)}
 mkdir -p "$out"
-q=() envs=(1024 4096 16384) lift=(--batch 1024 --time 4096) eps=4 dev=() dpq=()
+q=() envs=(1024 4096 16384) big=65536 lift=(--batch 1024 --time 4096) eps=4 dev=() dpq=()
 if [[ ${QUICK:-0} == 1 ]]; then
-  q=(--quick) envs=(8 16) lift=(--batch 4 --time 256) eps=1 dev=(--device cpu --threads 1)
+  q=(--quick) envs=(8 16) big=32 lift=(--batch 4 --time 256) eps=1 dev=(--device cpu --threads 1)
   dpq=(--dp-quick --dp-steps 8)
 fi
 export PYTHONUNBUFFERED=1 SDL_VIDEODRIVER=dummy XLA_PYTHON_CLIENT_MEM_FRACTION=0.5
@@ -73,6 +73,9 @@ step torch 260 python -m experiments.bench_torch "${q[@]}" "${dev[@]}" --impls e
 # 2. MJX Push-T eval throughput, DP-T paper size in the loop
 step eval 140 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
   --repeats 2 --out "$out/eval"
+# 2a. the same policy sampling in bf16 (DiffusionConfig.inference_dtype), and 4x more envs
+step evalbf 200 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[-1]}" "$big" \
+  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --out "$out/eval-bf16"
 # 2b. where the eval program's time goes (policy sampling vs env step; command buffers off)
 step profeval 120 python -m experiments.profile_eval "${q[@]}" --n-envs "${envs[-1]}" \
   --steps 16 --out "$out/prof-eval"
