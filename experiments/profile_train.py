@@ -71,14 +71,15 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
     ds = synthetic_dataset(obs_dim, action_dim)
     trainer = make_train(make_policy(policy_cfg), train_cfg, ds)
     states = trainer.init_states(jnp.stack([jax.random.PRNGKey(0)]))
-    # The engine's own jitted program, bench_train's (with `--command-buffers`, a persistent
-    # compilation cache shared with a bench_train run makes this compile a cache hit; without,
-    # the XLA flags differ and it compiles anew); its optimised HLO is re-read through
-    # lower().compile(), a cache hit.
-    states, m = trainer.train_chunks(states, chunk)
+    # The engine's own program, bench_train's, compiled once (with `--command-buffers`, a
+    # persistent compilation cache shared with a bench_train run makes it a cache hit;
+    # without, the XLA flags differ and it compiles anew): the executable that runs is the
+    # one whose optimised HLO names its kernels.
+    run_chunk, compiled = trainer.compile_train_chunks(states, chunk)
+    names = op_names(compiled.as_text())
+    states, m = run_chunk(states)  # warm-up
     jax.block_until_ready(m)
-    names = op_names(trainer.lower_train_chunks(states, chunk).compile().as_text())
-    wall, events = traced_run(lambda: trainer.train_chunks(states, chunk)[1], trace_dir)
+    wall, events = traced_run(lambda: run_chunk(states)[1], trace_dir)
 
     def keys(name: str | None, op: str) -> dict[str, str]:
         if name is None:

@@ -93,6 +93,18 @@ def test_vmapped_seeds_equal_single():
     assert not np.allclose(p[0], p[1])
 
 
+def test_compile_train_chunks_runs_the_same_program_as_train_chunks():
+    tr = train.make_train(linear_policy(use_ema=True), CFG, tiny_dataset())
+    states = tr.init_states(jnp.stack([jax.random.PRNGKey(s) for s in (0, 1)]))
+    run, compiled = tr.compile_train_chunks(states, 5)
+    assert "HloModule" in compiled.as_text()
+    a, ma = run(states)
+    b, mb = tr.train_chunks(states, 5)
+    tree_close(a.params, b.params, atol=0)  # the same program: bitwise equal
+    np.testing.assert_array_equal(np.asarray(ma["loss"]), np.asarray(mb["loss"]))
+    assert ma["loss"].shape == (2, 5) and int(a.step[0]) == 5
+
+
 def test_fit_resume_equals_uninterrupted(tmp_path):
     pol, ds = linear_policy(use_ema=True), tiny_dataset()
     full = train.fit(pol, CFG, ds, seeds=[0, 1], run_dir=tmp_path / "a", progress=False)

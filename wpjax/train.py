@@ -21,7 +21,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -297,6 +297,16 @@ class Trainer:
         """`train_chunks`' own jitted program lowered for `states` (e.g. `.compile().as_text()`
         gives the optimised HLO that runs; with a persistent compilation cache, a cache hit)."""
         return self._chunks_fn().lower(states, self._device_arrays("train"), n_steps)
+
+    def compile_train_chunks(
+        self, states: TrainState, n_steps: int
+    ) -> tuple[Callable[[TrainState], tuple[TrainState, dict]], jax.stages.Compiled]:
+        """`train_chunks` for `n_steps`, compiled once: (run(states) -> (states, metrics), the
+        executable). Profilers read the executable's HLO (`.as_text()`) and time `run`, the
+        same program, without compiling twice (a second compile when no cache is set)."""
+        compiled = self.lower_train_chunks(states, n_steps).compile()
+        arrays = self._device_arrays("train")
+        return (lambda st: compiled(st, arrays)), compiled
 
     def val_losses(self, states: TrainState) -> jax.Array:
         """Validation loss per seed (S,) on the val split (train split when there is none)."""
