@@ -109,7 +109,7 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
                         "own, TF32 on recent NVIDIA GPUs); changes the policy's numerics")
     p.add_argument(f"{prefix}dtype", default=None, dest="dtype", metavar="DTYPE",
-                   choices=["float32", "bfloat16", "float16"],  # diffusion.INFERENCE_DTYPES
+                   choices=["float32", "bfloat16"],  # diffusion.INFERENCE_DTYPES
                    help="compute dtype of the policy network at sampling time, e.g. bfloat16 "
                         "(DiffusionConfig.inference_dtype; default float32); changes the "
                         "policy's numerics")

@@ -54,7 +54,7 @@ __all__ = [
 ]
 
 
-INFERENCE_DTYPES = (None, "float32", "bfloat16", "float16")
+INFERENCE_DTYPES = (None, "float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +83,7 @@ class DiffusionConfig:
     # cast once per policy call, the network's inputs, activations and output are in that
     # dtype, and the DDPM/DDIM update stays float32. Halves the memory traffic that bounds
     # DP-T's sampling on a GPU (1.59x faster sampling at 16,384 envs on an H200: BENCHMARKS);
-    # changes the numerics (docs/performance.md has the check against float32).
+    # changes the numerics (BENCHMARKS.md, GPU session 5, has the check against float32).
     inference_dtype: str | None = None
 
     def __post_init__(self) -> None:
