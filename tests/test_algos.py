@@ -179,37 +179,6 @@ def test_diffusion_config_checks():
     assert (p.pad_before, p.pad_after) == (1, 7)
 
 
-def _dot_algorithms(stablehlo: str) -> tuple[int, int]:
-    """(dot_general ops, those with bf16 input rounding) in StableHLO text."""
-    dots = [ln for ln in stablehlo.splitlines() if "stablehlo.dot_general" in ln]
-    return len(dots), sum("lhs_precision_type = bf16" in ln for ln in dots)
-
-
-@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
-def test_inference_precision_reaches_every_sampling_matmul_only(trunk):
-    """BF16_BF16_F32 marks each matmul of `act` (the sampler's network calls), none of `loss`."""
-    with pytest.raises(ValueError, match="inference_precision"):
-        diffusion.DiffusionConfig(inference_precision="bf16")
-    ds = tiny_dataset()
-    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=4, n_obs_steps=2,
-                                    n_action_steps=2, num_inference_steps=3, sampler="ddim",
-                                    inference_precision="BF16_BF16_F32")
-    pol = diffusion.make_policy(cfg)
-    params = pol.init(jax.random.PRNGKey(0), ds)
-    o = jnp.asarray(ds.obs[:2])
-    act = jax.jit(lambda p, o: pol.act(p, o, key=jax.random.PRNGKey(1)))
-    n, bf16 = _dot_algorithms(act.lower(params, o).as_text())
-    assert n > 0 and bf16 == n
-    batch = data.Batch(obs=jnp.asarray(ds.obs[None, :4]), action=jnp.asarray(ds.action[None, :4]))
-    loss = jax.jit(lambda p, b: pol.loss(p, b, key=jax.random.PRNGKey(2))[0])
-    n, bf16 = _dot_algorithms(loss.lower(params, batch).as_text())
-    assert n > 0 and bf16 == 0
-    plain = diffusion.make_policy(dataclasses.replace(cfg, inference_precision=None))
-    n, bf16 = _dot_algorithms(jax.jit(lambda p, o: plain.act(p, o, key=jax.random.PRNGKey(1)))
-                              .lower(params, o).as_text())
-    assert n > 0 and bf16 == 0
-
-
 DIFF_TRUNKS = {
     "tdiff": TDiffConfig.quick(n_layer=1, n_head=2, n_emb=16),
     "wavelet": DPWaveletConfig(n_layer=2, n_head=2, n_emb=16),
@@ -241,10 +210,47 @@ def test_diffusion_overfits_and_acts(trunk):
     assert np.all(err < 0.03 * span) and np.any(err > 0), (err, span)  # measured 0.5-1%
 
 
+def _dot_algorithms(stablehlo: str) -> tuple[int, int]:
+    """(dot_general ops, those with bf16 input rounding) in StableHLO text."""
+    dots = [ln for ln in stablehlo.splitlines() if "stablehlo.dot_general" in ln]
+    return len(dots), sum("lhs_precision_type = bf16" in ln for ln in dots)
+
+
 def _dot_dtypes(stablehlo: str) -> tuple[int, int]:
     """(dot_general ops, those whose operands are bf16) in StableHLO text."""
     dots = [ln.split(":")[-1] for ln in stablehlo.splitlines() if "stablehlo.dot_general" in ln]
     return len(dots), sum(ln.split("->")[0].count("bf16") == 2 for ln in dots)
+
+
+def _sampling_and_loss(trunk: str, **numerics):
+    """A tiny DDIM-3 policy with `numerics` (inference_precision / inference_dtype): (jitted
+    act, its params and obs, StableHLO of act, StableHLO of the loss)."""
+    ds = tiny_dataset()
+    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=4, n_obs_steps=2,
+                                    n_action_steps=2, num_inference_steps=3, sampler="ddim",
+                                    **numerics)
+    pol = diffusion.make_policy(cfg)
+    params = pol.init(jax.random.PRNGKey(0), ds)
+    o = jnp.asarray(ds.obs[:2])
+    act = jax.jit(lambda p, o: pol.act(p, o, key=jax.random.PRNGKey(1)))
+    batch = data.Batch(obs=jnp.asarray(ds.obs[None, :4]), action=jnp.asarray(ds.action[None, :4]))
+    loss = jax.jit(lambda p, b: pol.loss(p, b, key=jax.random.PRNGKey(2))[0])
+    return (act, params, o, act.lower(params, o).as_text(),
+            loss.lower(params, batch).as_text())
+
+
+@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
+def test_inference_precision_reaches_every_sampling_matmul_only(trunk):
+    """BF16_BF16_F32 marks each matmul of `act` (the sampler's network calls), none of `loss`."""
+    with pytest.raises(ValueError, match="inference_precision"):
+        diffusion.DiffusionConfig(inference_precision="bf16")
+    *_, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_precision="BF16_BF16_F32")
+    n, bf16 = _dot_algorithms(act_hlo)
+    assert n > 0 and bf16 == n
+    n, bf16 = _dot_algorithms(loss_hlo)
+    assert n > 0 and bf16 == 0
+    n, bf16 = _dot_algorithms(_sampling_and_loss(trunk)[3])
+    assert n > 0 and bf16 == 0
 
 
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
@@ -253,20 +259,13 @@ def test_inference_dtype_runs_every_sampling_matmul_in_bf16_only(trunk):
     promotion anywhere in the network), `loss` keeps float32, actions come back float32."""
     with pytest.raises(ValueError, match="inference_dtype"):
         diffusion.DiffusionConfig(inference_dtype="bf16")
-    ds = tiny_dataset()
-    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=4, n_obs_steps=2,
-                                    n_action_steps=2, num_inference_steps=3, sampler="ddim",
-                                    inference_dtype="bfloat16")
-    pol = diffusion.make_policy(cfg)
-    params = pol.init(jax.random.PRNGKey(0), ds)
-    o = jnp.asarray(ds.obs[:2])
-    act = jax.jit(lambda p, o: pol.act(p, o, key=jax.random.PRNGKey(1)))
-    n, bf16 = _dot_dtypes(act.lower(params, o).as_text())
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_dtype="bfloat16")
+    n, bf16 = _dot_dtypes(act_hlo)
     assert n > 0 and bf16 == n
     assert act(params, o).dtype == jnp.float32
-    batch = data.Batch(obs=jnp.asarray(ds.obs[None, :4]), action=jnp.asarray(ds.action[None, :4]))
-    loss = jax.jit(lambda p, b: pol.loss(p, b, key=jax.random.PRNGKey(2))[0])
-    n, bf16 = _dot_dtypes(loss.lower(params, batch).as_text())
+    n, bf16 = _dot_dtypes(loss_hlo)
+    assert n > 0 and bf16 == 0
+    n, bf16 = _dot_dtypes(_sampling_and_loss(trunk)[3])
     assert n > 0 and bf16 == 0
 
 
