@@ -1,7 +1,15 @@
-"""Time `wpjax.lifting` analyze+synthesize against PyWavelets, and GPU bytes/s against bandwidth.
+"""Time `wpjax.lifting` analyze+synthesize against PyWavelets and jaxwt, and GPU bytes/s
+against bandwidth.
 
     python -m experiments.bench_lifting                 # (256, 1024, 64), 4 levels, CPU + pywt
     python -m experiments.bench_lifting --no-pywt       # e.g. on a GPU
+
+The baselines time the same round trip (wavedec + waverec, same wavelet, levels, data and time
+axis) for Haar and db2, next to wpjax's periodization rows: PyWavelets (NumPy/C, on the host)
+in its periodization mode, and jaxwt (JAX convolutions, jitted, on the same device as wpjax;
+timed when it is installed, `pip install jaxwt`) in its zero-padding mode, as it has no
+periodization. For Haar at a length divisible by 2^levels the two modes compute the same
+coefficients; for db2 jaxwt's keep a few extra boundary coefficients per level.
 
 Prints a Markdown table (and writes it with a JSON copy under --out when given). Bytes/s counts
 the minimum traffic of a round trip in float32: read x, write the coefficients, read them,
@@ -52,6 +60,22 @@ def _pywt_seconds(x: np.ndarray, wavelet: str, levels: int, repeats: int) -> flo
     return float(np.median(times))
 
 
+def _jaxwt_roundtrip(wavelet: str, levels: int, length: int):
+    """jitted jaxwt wavedec + waverec along axis -2 (zero padding), cropped to `length`; None
+    when jaxwt is not installed."""
+    try:
+        import jaxwt
+    except ImportError:
+        return None
+
+    @jax.jit
+    def roundtrip(x):
+        c = jaxwt.wavedec(x, wavelet, mode="zero", level=levels, axis=-2)
+        return jaxwt.waverec(c, wavelet, axis=-2)[..., :length, :]
+
+    return roundtrip
+
+
 def peak_bandwidth(device: jax.Device) -> float | None:
     """Datasheet bandwidth of `device` in bytes/s, or None when unknown (e.g. CPU)."""
     kind = getattr(device, "device_kind", "")
@@ -92,11 +116,21 @@ def run(args: argparse.Namespace) -> list[dict]:
                 "max_err": err,
                 "pywt_ms": None,
                 "speedup_vs_pywt": None,
+                "jaxwt_ms": None,
+                "speedup_vs_jaxwt": None,
+                "jaxwt_max_err": None,
             }
-            if args.pywt and mode == "periodization" and wavelet in ("haar", "db2"):
+            baseline = mode == "periodization" and wavelet in ("haar", "db2")
+            if args.pywt and baseline:
                 pw = _pywt_seconds(x_np, wavelet, args.levels, max(3, args.repeats // 4))
                 row["pywt_ms"] = 1e3 * pw
                 row["speedup_vs_pywt"] = pw / sec
+            jw = _jaxwt_roundtrip(wavelet, args.levels, args.time) if args.jaxwt else None
+            if jw is not None and baseline:
+                row["jaxwt_max_err"] = float(jnp.max(jnp.abs(jw(x) - x)))
+                jsec = _median_seconds(jw, x, repeats=args.repeats)
+                row["jaxwt_ms"] = 1e3 * jsec
+                row["speedup_vs_jaxwt"] = jsec / sec
             rows.append(row)
     header = {
         "device": f"{device.platform}:{getattr(device, 'device_kind', '')}",
@@ -118,14 +152,15 @@ def to_markdown(result: list[dict]) -> str:
         + (f", datasheet {head['peak_GB_per_s']:.0f} GB/s" if head["peak_GB_per_s"] else ""),
         "",
         "| wavelet | mode | wpjax ms | GB/s | of copy | of peak | pywt ms | speed-up vs pywt |"
-        " max err |",
-        "|---|---|---|---|---|---|---|---|---|",
+        " jaxwt ms | speed-up vs jaxwt | max err |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['wavelet']} | {r['mode']} | {r['wpjax_ms']:.2f} | {r['GB_per_s']:.1f} | "
             f"{fmt(r['frac_copy'], '.0%')} | {fmt(r['frac_peak'], '.0%')} | "
             f"{fmt(r['pywt_ms'], '.1f')} | {fmt(r['speedup_vs_pywt'], '.1f')} | "
+            f"{fmt(r.get('jaxwt_ms'), '.2f')} | {fmt(r.get('speedup_vs_jaxwt'), '.1f')} | "
             f"{r['max_err']:.1e} |"
         )
     return "\n".join(lines)
@@ -148,6 +183,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median is kept)")
     p.add_argument(
         "--no-pywt", dest="pywt", action="store_false", help="skip the PyWavelets baseline"
+    )
+    p.add_argument(
+        "--no-jaxwt", dest="jaxwt", action="store_false",
+        help="skip the jaxwt baseline (it is timed only where jaxwt is installed)",
     )
     p.add_argument("--out", type=Path, default=None, help="folder for bench_lifting.{md,json}")
     return p
