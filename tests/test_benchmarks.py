@@ -28,6 +28,31 @@ def test_tiny_lifting_benchmark_writes_outputs(tmp_path):
     assert all(r["max_err"] < 1e-5 for r in rows)
     assert saved["run"]["commit"]
     assert rows[0]["speedup_vs_pywt"] is not None  # pywt ran in the same process
+    # jaxwt (a dev dependency) ran for Haar and db2 periodization only, and reconstructs
+    timed = [r for r in rows if r["jaxwt_ms"] is not None]
+    assert [(r["wavelet"], r["mode"]) for r in timed] == [("haar", "periodization"),
+                                                          ("db2", "periodization")]
+    assert all(r["jaxwt_max_err"] < 1e-5 and r["speedup_vs_jaxwt"] > 0 for r in timed)
+    assert "| jaxwt ms |" in md
+
+
+def test_jaxwt_baseline_is_the_same_transform_for_haar():
+    """jaxwt's zero-padded Haar equals wpjax's periodization Haar at a length divisible by
+    2^levels (the bench's claim), coefficient for coefficient (details in pywt's sign)."""
+    import jax.numpy as jnp
+    import jaxwt
+    import numpy as np
+
+    from wpjax import lifting
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(3, 64, 2)), jnp.float32)
+    theirs = jaxwt.wavedec(x, "haar", mode="zero", level=3, axis=-2)  # [cA3, cD3, cD2, cD1]
+    ours = lifting.analyze(x, "haar", levels=3, mode="periodization")
+    np.testing.assert_allclose(np.asarray(theirs[0]), np.asarray(ours.approx), atol=1e-5)
+    sign, shift = lifting.pywt_convention("haar")
+    assert shift == 0
+    for t, o in zip(theirs[1:], ours.details[::-1]):
+        np.testing.assert_allclose(np.asarray(t), sign * np.asarray(o), atol=1e-5)
 
 
 def test_train_table_reports_ratio_to_baseline():
