@@ -85,8 +85,9 @@ step orig 30 python -m experiments.bench_pusht_original --processes 1 "$procs" -
 # 3b. the original Push-T in an AsyncVectorEnv with the same DP-T (DDIM-10, DDPM-100) in the loop
 step origdp 90 python -m experiments.bench_pusht_original --policies --dp-samplers ddim-10 ddpm-100 \
   --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --out "$out/origdp"
-# 4. lifting bandwidth at 1 GiB (host dispatch negligible next to the kernels)
-step lift 40 python -m experiments.bench_lifting --no-pywt "${lift[@]}" \
+# 4. lifting bandwidth at 1 GiB (host dispatch negligible next to the kernels), with jaxwt as a
+#    baseline where its wheel is carried
+step lift 60 python -m experiments.bench_lifting --no-pywt "${lift[@]}" \
   --channels 64 --repeats 10 --wavelets haar db2 --out "$out/lift"
 # 5. where the wavelet trunks' step time goes (compiles anew, command buffers off: ~100 s for
 #    WaveletNet, ~210 s for DP-Wavelet)
