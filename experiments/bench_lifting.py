@@ -97,6 +97,9 @@ def run(args: argparse.Namespace) -> list[dict]:
     peak = peak_bandwidth(device)
     rows = []
     for wavelet in args.wavelets:
+        has_baselines = wavelet in ("haar", "db2")
+        # jaxwt's jitted round trip, built once per wavelet (None: skipped or not installed)
+        jw = _jaxwt_roundtrip(wavelet, args.levels, args.time) if args.jaxwt else None
         for mode in args.modes:
 
             @jax.jit
@@ -120,12 +123,11 @@ def run(args: argparse.Namespace) -> list[dict]:
                 "speedup_vs_jaxwt": None,
                 "jaxwt_max_err": None,
             }
-            baseline = mode == "periodization" and wavelet in ("haar", "db2")
+            baseline = has_baselines and mode == "periodization"
             if args.pywt and baseline:
                 pw = _pywt_seconds(x_np, wavelet, args.levels, max(3, args.repeats // 4))
                 row["pywt_ms"] = 1e3 * pw
                 row["speedup_vs_pywt"] = pw / sec
-            jw = _jaxwt_roundtrip(wavelet, args.levels, args.time) if args.jaxwt else None
             if jw is not None and baseline:
                 row["jaxwt_max_err"] = float(jnp.max(jnp.abs(jw(x) - x)))
                 jsec = _median_seconds(jw, x, repeats=args.repeats)

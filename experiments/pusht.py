@@ -410,11 +410,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-sampler", type=common.sampler_arg, default=None, dest="eval_sampler",
                    help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
                         "paper: ddpm-100, DP's)")
-    p.add_argument("--eval-dtype", choices=["float32", "bfloat16"], default=None,
-                   dest="eval_dtype",
+    p.add_argument("--eval-dtype", choices=[d for d in diffusion.INFERENCE_DTYPES if d],
+                   default=None, dest="eval_dtype",
                    help="compute dtype of the policy network while evaluating (default "
                         "float32; bfloat16 samples faster on a GPU and changes the numerics, "
-                        "docs/performance.md); with --resume only the evaluation reruns")
+                        "docs/algorithms.md); with --resume only the evaluation reruns")
     return p
 
 
