@@ -13,8 +13,14 @@ coefficients; for db2 jaxwt's keep a few extra boundary coefficients per level.
 
 Prints a Markdown table (and writes it with a JSON copy under --out when given). Bytes/s counts
 the minimum traffic of a round trip in float32: read x, write the coefficients, read them,
-write the reconstruction (4 x the array size); "copy" is a measured `y = 2x` on the same
-device, the practical bandwidth ceiling, and "peak" the card's datasheet bandwidth.
+write the reconstruction (4 x the array size); "copy" is a measured `y = -x` on the same
+device, the practical bandwidth ceiling, and "peak" the card's datasheet bandwidth. `analyze`
+and `synthesize` are also timed alone, as a notebook calls them (2 x the array size each).
+
+By default each call is timed from the host (dispatch included). `--loop K` times K chained
+round trips (and K chained copies) inside one jitted `lax.fori_loop` instead and divides by K,
+so that only the kernels and the gaps between them count: on a GPU, the figure to set against
+the bandwidth.
 """
 
 from __future__ import annotations
@@ -42,6 +48,14 @@ def _median_seconds(fn, *args, repeats: int) -> float:
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def _chained(fn, loop: int):
+    """`fn` applied `loop` times in one jitted `lax.fori_loop` (each pass reads the last one's
+    output, so XLA can neither hoist nor merge the passes); `fn` itself when `loop` is 0."""
+    if loop <= 0:
+        return jax.jit(fn)
+    return jax.jit(lambda x: jax.lax.fori_loop(0, loop, lambda _, y: fn(y), x))
 
 
 def _pywt_seconds(x: np.ndarray, wavelet: str, levels: int, repeats: int) -> float:
@@ -92,7 +106,9 @@ def run(args: argparse.Namespace) -> list[dict]:
     x_np = np.random.default_rng(0).normal(size=shape).astype(np.float32)
     x = jax.device_put(jnp.asarray(x_np), device)
     nbytes = x_np.nbytes
-    copy_s = _median_seconds(jax.jit(lambda x: 2.0 * x), x, repeats=args.repeats)
+    per_call = max(args.loop, 1)  # chained passes per timed call
+    copy_s = _median_seconds(_chained(jnp.negative, args.loop), x, repeats=args.repeats)
+    copy_s /= per_call
     copy_bw = 2 * nbytes / copy_s
     peak = peak_bandwidth(device)
     rows = []
@@ -102,13 +118,22 @@ def run(args: argparse.Namespace) -> list[dict]:
         jw = _jaxwt_roundtrip(wavelet, args.levels, args.time) if args.jaxwt else None
         for mode in args.modes:
 
-            @jax.jit
-            def roundtrip(x, wavelet=wavelet, mode=mode):
-                c = lifting.analyze(x, wavelet, levels=args.levels, mode=mode)
+            def analyze(x, wavelet=wavelet, mode=mode):
+                return lifting.analyze(x, wavelet, levels=args.levels, mode=mode)
+
+            def synthesize(c, wavelet=wavelet, mode=mode):
                 return lifting.synthesize(c, wavelet, mode=mode, length=args.time)
 
-            err = float(jnp.max(jnp.abs(roundtrip(x) - x)))
-            sec = _median_seconds(roundtrip, x, repeats=args.repeats)
+            def roundtrip(x):
+                return synthesize(analyze(x))
+
+            err = float(jnp.max(jnp.abs(jax.jit(roundtrip)(x) - x)))
+            sec = _median_seconds(_chained(roundtrip, args.loop), x, repeats=args.repeats)
+            sec /= per_call
+            coeffs = jax.jit(analyze)(x)
+            ana_s = _median_seconds(jax.jit(analyze), x, repeats=args.repeats)
+            syn_s = _median_seconds(jax.jit(synthesize), coeffs, repeats=args.repeats)
+            del coeffs
             row = {
                 "wavelet": wavelet,
                 "mode": mode,
@@ -116,6 +141,10 @@ def run(args: argparse.Namespace) -> list[dict]:
                 "GB_per_s": 4 * nbytes / sec / 1e9,
                 "frac_copy": (4 * nbytes / sec) / copy_bw,
                 "frac_peak": (4 * nbytes / sec) / peak if peak else None,
+                "analyze_ms": 1e3 * ana_s,
+                "analyze_GB_per_s": 2 * nbytes / ana_s / 1e9,
+                "synthesize_ms": 1e3 * syn_s,
+                "synthesize_GB_per_s": 2 * nbytes / syn_s / 1e9,
                 "max_err": err,
                 "pywt_ms": None,
                 "speedup_vs_pywt": None,
@@ -130,7 +159,8 @@ def run(args: argparse.Namespace) -> list[dict]:
                 row["speedup_vs_pywt"] = pw / sec
             if jw is not None and baseline:
                 row["jaxwt_max_err"] = float(jnp.max(jnp.abs(jw(x) - x)))
-                jsec = _median_seconds(jw, x, repeats=args.repeats)
+                jsec = _median_seconds(_chained(jw, args.loop), x, repeats=args.repeats)
+                jsec /= per_call
                 row["jaxwt_ms"] = 1e3 * jsec
                 row["speedup_vs_jaxwt"] = jsec / sec
             rows.append(row)
@@ -138,6 +168,7 @@ def run(args: argparse.Namespace) -> list[dict]:
         "device": f"{device.platform}:{getattr(device, 'device_kind', '')}",
         "shape": shape,
         "levels": args.levels,
+        "timer": f"device loop of {args.loop}" if args.loop > 0 else "host, per call",
         "copy_GB_per_s": copy_bw / 1e9,
         "peak_GB_per_s": peak / 1e9 if peak else None,
     }
@@ -150,17 +181,23 @@ def to_markdown(result: list[dict]) -> str:
     fmt = lambda v, f: "–" if v is None else format(v, f)  # noqa: E731
     lines = [
         f"Device {head['device']}, x {tuple(head['shape'])} float32, {head['levels']} levels; "
+        f"round trips timed by {head.get('timer', 'host, per call')}; "
         f"measured copy bandwidth {head['copy_GB_per_s']:.1f} GB/s"
         + (f", datasheet {head['peak_GB_per_s']:.0f} GB/s" if head["peak_GB_per_s"] else ""),
         "",
-        "| wavelet | mode | wpjax ms | GB/s | of copy | of peak | pywt ms | speed-up vs pywt |"
-        " jaxwt ms | speed-up vs jaxwt | max err |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| wavelet | mode | wpjax ms | GB/s | of copy | of peak | analyze ms (GB/s) |"
+        " synthesize ms (GB/s) | pywt ms | speed-up vs pywt | jaxwt ms | speed-up vs jaxwt |"
+        " max err |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        alone = "".join(
+            f"{r[k + '_ms']:.2f} ({r[k + '_GB_per_s']:.0f}) | " if r.get(k + "_ms") else "– | "
+            for k in ("analyze", "synthesize")
+        )
         lines.append(
             f"| {r['wavelet']} | {r['mode']} | {r['wpjax_ms']:.2f} | {r['GB_per_s']:.1f} | "
-            f"{fmt(r['frac_copy'], '.0%')} | {fmt(r['frac_peak'], '.0%')} | "
+            f"{fmt(r['frac_copy'], '.0%')} | {fmt(r['frac_peak'], '.0%')} | {alone}"
             f"{fmt(r['pywt_ms'], '.1f')} | {fmt(r['speedup_vs_pywt'], '.1f')} | "
             f"{fmt(r.get('jaxwt_ms'), '.2f')} | {fmt(r.get('speedup_vs_jaxwt'), '.1f')} | "
             f"{r['max_err']:.1e} |"
@@ -183,6 +220,11 @@ def parser() -> argparse.ArgumentParser:
         "--modes", nargs="+", default=["periodization", "causal"], help="boundary modes to time"
     )
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median is kept)")
+    p.add_argument(
+        "--loop", type=int, default=0,
+        help="time K chained round trips (and copies) in one jitted lax.fori_loop per call and\n"
+        "divide by K, so host dispatch drops out (default 0: one call per timing)",
+    )
     p.add_argument(
         "--no-pywt", dest="pywt", action="store_false", help="skip the PyWavelets baseline"
     )

@@ -85,10 +85,11 @@ step orig 30 python -m experiments.bench_pusht_original --processes 1 "$procs" -
 # 3b. the original Push-T in an AsyncVectorEnv with the same DP-T (DDIM-10, DDPM-100) in the loop
 step origdp 90 python -m experiments.bench_pusht_original --policies --dp-samplers ddim-10 ddpm-100 \
   --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --out "$out/origdp"
-# 4. lifting bandwidth at 1 GiB (host dispatch negligible next to the kernels), with jaxwt as a
+# 4. lifting bandwidth at 1 GiB, 20 chained round trips per timed call (a device-side loop, so
+#    host dispatch drops out), with jaxwt as a
 #    baseline where its wheel is carried
 step lift 60 python -m experiments.bench_lifting --no-pywt "${lift[@]}" \
-  --channels 64 --repeats 10 --wavelets haar db2 --out "$out/lift"
+  --channels 64 --repeats 5 --loop 20 --wavelets haar db2 --out "$out/lift"
 # 5. where the wavelet trunks' step time goes (compiles anew, command buffers off: ~100 s for
 #    WaveletNet, ~210 s for DP-Wavelet)
 step prof 400 python -m experiments.profile_train "${q[@]}" --only MinGPT DP-T WaveletNet DP-Wavelet \

@@ -36,6 +36,23 @@ def test_tiny_lifting_benchmark_writes_outputs(tmp_path):
     assert "| jaxwt ms |" in md
 
 
+def test_lifting_device_loop_chains_the_passes(tmp_path):
+    """`--loop K` runs K passes, each on the last one's output (nothing hoisted or skipped)."""
+    import jax.numpy as jnp
+
+    x = jnp.arange(6.0)
+    assert bench_lifting._chained(lambda y: 2 * y + 1, 3)(x).tolist() == (8 * x + 7).tolist()
+    assert bench_lifting._chained(jnp.negative, 0)(x).tolist() == (-x).tolist()
+    bench_lifting.main(["--batch", "2", "--time", "32", "--channels", "2", "--repeats", "2",
+                        "--wavelets", "haar", "--modes", "causal", "--no-pywt", "--no-jaxwt",
+                        "--loop", "3", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "bench_lifting.json").read_text())
+    head, row = saved["result"]
+    assert head["timer"] == "device loop of 3"
+    assert row["max_err"] < 1e-5 and row["analyze_ms"] > 0 and row["synthesize_ms"] > 0
+    assert "by device loop of 3" in (tmp_path / "bench_lifting.md").read_text()
+
+
 def test_jaxwt_baseline_is_the_same_transform_for_haar():
     """jaxwt's zero-padded Haar equals wpjax's periodization Haar at a length divisible by
     2^levels (the bench's claim), coefficient for coefficient (details in pywt's sign)."""
