@@ -90,6 +90,23 @@ def _jaxwt_roundtrip(wavelet: str, levels: int, length: int):
     return roundtrip
 
 
+def _paths(wavelet: str, args: argparse.Namespace, x: jax.Array) -> list[tuple[str, str]]:
+    """(mode, kernel) rows for `wavelet`: each of `--kernels`, resolved ("auto" becomes the
+    path `lifting` picks here: "pallas" or "xla"), once each; "pallas" is left out where the
+    kernels do not apply (e.g. db2)."""
+    scheme = lifting.WAVELETS[wavelet]
+    rows = []
+    for mode in args.modes:
+        for k in args.kernels:
+            try:
+                pallas = lifting._use_pallas(k, scheme, x.shape, args.levels, x.dtype)
+            except ValueError:  # kernel="pallas" where it cannot run
+                continue
+            if (mode, "pallas" if pallas else "xla") not in rows:
+                rows.append((mode, "pallas" if pallas else "xla"))
+    return rows
+
+
 def peak_bandwidth(device: jax.Device) -> float | None:
     """Datasheet bandwidth of `device` in bytes/s, or None when unknown (e.g. CPU)."""
     kind = getattr(device, "device_kind", "")
@@ -116,13 +133,13 @@ def run(args: argparse.Namespace) -> list[dict]:
         has_baselines = wavelet in ("haar", "db2")
         # jaxwt's jitted round trip, built once per wavelet (None: skipped or not installed)
         jw = _jaxwt_roundtrip(wavelet, args.levels, args.time) if args.jaxwt else None
-        for mode in args.modes:
+        for mode, kernel in _paths(wavelet, args, x):
 
-            def analyze(x, wavelet=wavelet, mode=mode):
-                return lifting.analyze(x, wavelet, levels=args.levels, mode=mode)
+            def analyze(x, wavelet=wavelet, mode=mode, kernel=kernel):
+                return lifting.analyze(x, wavelet, levels=args.levels, mode=mode, kernel=kernel)
 
-            def synthesize(c, wavelet=wavelet, mode=mode):
-                return lifting.synthesize(c, wavelet, mode=mode, length=args.time)
+            def synthesize(c, wavelet=wavelet, mode=mode, kernel=kernel):
+                return lifting.synthesize(c, wavelet, mode=mode, length=args.time, kernel=kernel)
 
             def roundtrip(x):
                 return synthesize(analyze(x))
@@ -137,6 +154,7 @@ def run(args: argparse.Namespace) -> list[dict]:
             row = {
                 "wavelet": wavelet,
                 "mode": mode,
+                "kernel": kernel,
                 "wpjax_ms": 1e3 * sec,
                 "GB_per_s": 4 * nbytes / sec / 1e9,
                 "frac_copy": (4 * nbytes / sec) / copy_bw,
@@ -152,7 +170,9 @@ def run(args: argparse.Namespace) -> list[dict]:
                 "speedup_vs_jaxwt": None,
                 "jaxwt_max_err": None,
             }
-            baseline = has_baselines and mode == "periodization"
+            # baselines once per (wavelet, mode), next to the first (default) path's row
+            baseline = has_baselines and mode == "periodization" and kernel == _paths(
+                wavelet, args, x)[0][1]
             if args.pywt and baseline:
                 pw = _pywt_seconds(x_np, wavelet, args.levels, max(3, args.repeats // 4))
                 row["pywt_ms"] = 1e3 * pw
@@ -185,10 +205,10 @@ def to_markdown(result: list[dict]) -> str:
         f"measured copy bandwidth {head['copy_GB_per_s']:.1f} GB/s"
         + (f", datasheet {head['peak_GB_per_s']:.0f} GB/s" if head["peak_GB_per_s"] else ""),
         "",
-        "| wavelet | mode | wpjax ms | GB/s | of copy | of peak | analyze ms (GB/s) |"
+        "| wavelet | mode | kernel | wpjax ms | GB/s | of copy | of peak | analyze ms (GB/s) |"
         " synthesize ms (GB/s) | pywt ms | speed-up vs pywt | jaxwt ms | speed-up vs jaxwt |"
         " max err |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         alone = "".join(
@@ -196,7 +216,8 @@ def to_markdown(result: list[dict]) -> str:
             for k in ("analyze", "synthesize")
         )
         lines.append(
-            f"| {r['wavelet']} | {r['mode']} | {r['wpjax_ms']:.2f} | {r['GB_per_s']:.1f} | "
+            f"| {r['wavelet']} | {r['mode']} | {r.get('kernel', 'xla')} | {r['wpjax_ms']:.2f} | "
+            f"{r['GB_per_s']:.1f} | "
             f"{fmt(r['frac_copy'], '.0%')} | {fmt(r['frac_peak'], '.0%')} | {alone}"
             f"{fmt(r['pywt_ms'], '.1f')} | {fmt(r['speedup_vs_pywt'], '.1f')} | "
             f"{fmt(r.get('jaxwt_ms'), '.2f')} | {fmt(r.get('speedup_vs_jaxwt'), '.1f')} | "
@@ -218,6 +239,11 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--modes", nargs="+", default=["periodization", "causal"], help="boundary modes to time"
+    )
+    p.add_argument(
+        "--kernels", nargs="+", default=["auto", "xla"], choices=list(lifting.KERNELS),
+        help="lifting paths to time (default: auto and xla; auto is the one-pass Pallas\n"
+        "kernels for Haar on a GPU, else xla; each path is timed once)",
     )
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median is kept)")
     p.add_argument(

@@ -25,6 +25,11 @@ Three families share one entry point, `analyze` / `synthesize`:
   for networks that run their own splitters (``wpjax.nn.wavelet``).
 
 Everything works under `jit`, `vmap` and `grad` and keeps the input dtype.
+
+On a GPU, classical Haar (length divisible by ``2**levels``, channels a power of two) runs as
+one-pass Pallas kernels (`wpjax.lifting_kernels`): the same coefficients (to float
+rounding), at the speed of a copy instead of one pass per level. ``kernel="xla"`` forces the
+fused-XLA path, ``kernel="pallas"`` the kernels (on a CPU through Pallas' interpreter).
 """
 
 from __future__ import annotations
@@ -38,10 +43,13 @@ from typing import Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from wpjax import lifting_kernels
 from wpjax.checks import check_finite, check_floating, check_rank
 
 Mode = Literal["periodization", "causal"]
 MODES = ("periodization", "causal")
+Kernel = Literal["auto", "xla", "pallas"]
+KERNELS = ("auto", "xla", "pallas")
 _LAYOUT = "(..., time, channels)"
 
 
@@ -385,6 +393,25 @@ def _synthesize_classical(
     return s
 
 
+def _use_pallas(kernel: str, scheme: LiftingScheme, shape, levels: int, dtype) -> bool:
+    """Resolve `kernel` for a classical transform: True runs `lifting_kernels`."""
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown kernel {kernel!r}; choose one of {KERNELS}")
+    if kernel == "xla":
+        return False
+    why = lifting_kernels.unsupported_reason(
+        scheme.steps, scheme.phase, scheme.orthogonal, tuple(shape), levels, dtype
+    )
+    if kernel == "pallas" and why is not None:
+        raise ValueError(f"kernel='pallas' cannot run {scheme.name!r} here: {why}; use 'xla'")
+    return why is None and (kernel == "pallas" or jax.default_backend() == "gpu")
+
+
+def _pallas_args(scheme: LiftingScheme) -> tuple:
+    interpret = jax.default_backend() == "cpu"
+    return lifting_kernels.pointwise(scheme.steps), scheme.scale_e, scheme.scale_o, interpret
+
+
 def pywt_convention(wavelet: str) -> tuple[float, int]:
     """`(detail_sign, detail_shift)` relating our periodization coefficients to pywt's.
 
@@ -642,18 +669,24 @@ def analyze(
     *,
     levels: int = 1,
     mode: Mode = "periodization",
+    kernel: Kernel = "auto",
 ) -> Coeffs | RedundantCoeffs:
     """Wavelet analysis along time of `x` (..., T, C).
 
     With a wavelet name: decimated `Coeffs(approx (..., T/2**L, C), details)` (finest detail
     first). With `RedundantParams` (from `init`) or `FixedRedundantParams` (from `fixed`):
     `RedundantCoeffs(smooth, details)`, every stream (..., T, C); `levels`/`mode` are taken
-    from the params.
+    from the params. `kernel` picks the classical path: ``"auto"`` (one-pass Pallas kernels
+    where they apply on a GPU, else XLA), ``"xla"`` or ``"pallas"`` (see the module doc).
     """
     if isinstance(wavelet, (RedundantParams, FixedRedundantParams)):
         _check_redundant(x, wavelet)
         return _analyze_redundant(x, wavelet)
-    _check_classical(x, wavelet, levels, mode)
+    scheme = _check_classical(x, wavelet, levels, mode)
+    if _use_pallas(kernel, scheme, x.shape, levels, x.dtype):
+        steps, scale_e, scale_o, interpret = _pallas_args(scheme)
+        approx, details = lifting_kernels.analyze(x, steps, scale_e, scale_o, levels, interpret)
+        return Coeffs(approx, details)
     return _analyze_classical(x, wavelet, levels, mode)
 
 
@@ -663,11 +696,13 @@ def synthesize(
     *,
     mode: Mode = "periodization",
     length: int | None = None,
+    kernel: Kernel = "auto",
 ) -> jax.Array:
     """Inverse of `analyze`: coefficients -> signal (..., T, C).
 
     Classical: pass the same `wavelet` and `mode`; in ``"causal"`` mode also the original
     time `length` (static), since padded levels make it ambiguous. Redundant: pass the params.
+    `kernel` as in `analyze` (either path inverts either path's coefficients).
     """
     if isinstance(wavelet, (RedundantParams, FixedRedundantParams)):
         if not isinstance(coeffs, RedundantCoeffs) or len(coeffs.details) != len(
@@ -696,6 +731,12 @@ def synthesize(
             f"coefficient lengths {got} (approx {coeffs.approx.shape[-2]}) do not match a "
             f"signal of length {length} with {levels} levels (expected {expected})"
         )
+    shape = coeffs.approx.shape[:-2] + (length, coeffs.approx.shape[-1])
+    if _use_pallas(kernel, scheme, shape, levels, coeffs.approx.dtype):
+        steps, scale_e, scale_o, interpret = _pallas_args(scheme)
+        return lifting_kernels.synthesize(
+            coeffs.approx, tuple(coeffs.details), steps, scale_e, scale_o, interpret
+        )
     return _synthesize_classical(coeffs, wavelet, mode, lengths)
 
 
@@ -703,6 +744,7 @@ __all__ = [
     "Coeffs",
     "FixedLevel",
     "FixedRedundantParams",
+    "KERNELS",
     "LiftingScheme",
     "MODES",
     "RedundantCoeffs",

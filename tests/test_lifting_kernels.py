@@ -1,0 +1,126 @@
+"""wpjax.lifting_kernels (one-pass Pallas Haar, interpreted on the CPU) against the XLA path."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wpjax import lifting, lifting_kernels
+
+RNG = np.random.default_rng(7)
+
+
+def signal(*shape, dtype=np.float32):
+    return jnp.asarray(RNG.normal(size=shape).astype(dtype))
+
+
+# (shape, levels): leading dims, one and several channel tiles (C = 128 is two tiles of 64),
+# an odd number of blocks (48 / 16 = 3, so one block per program), one level up to five
+CASES = [((2, 64, 8), 3), ((3, 2, 48, 4), 4), ((1, 32, 128), 2), ((64, 1), 1), ((2, 64, 2), 5)]
+
+
+@pytest.mark.parametrize("mode", ["periodization", "causal"])
+@pytest.mark.parametrize("shape,levels", CASES)
+def test_pallas_analysis_equals_xla(shape, levels, mode):
+    """Same operations in the same order: equal up to where each compiler contracts a
+    multiply-add (a few ulps; bit for bit in most cases)."""
+    x = signal(*shape)
+    ours = lifting.analyze(x, "haar", levels=levels, mode=mode, kernel="pallas")
+    ref = lifting.analyze(x, "haar", levels=levels, mode=mode, kernel="xla")
+    assert jax.tree.structure(ours) == jax.tree.structure(ref)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape,levels", CASES)
+def test_pallas_synthesis_inverts_either_path(shape, levels):
+    x = signal(*shape)
+    for source in ("pallas", "xla"):
+        c = lifting.analyze(x, "haar", levels=levels, kernel=source)
+        back = lifting.synthesize(c, "haar", kernel="pallas")
+        np.testing.assert_allclose(np.asarray(back), np.asarray(x), atol=2e-6)
+        ref = lifting.synthesize(c, "haar", kernel="xla")
+        np.testing.assert_allclose(np.asarray(back), np.asarray(ref), atol=1e-6)
+
+
+def test_pallas_gradients_match_finite_differences_and_xla():
+    x = signal(2, 32, 4)
+    w = signal(2, 8, 4)
+
+    def loss(x, kernel):
+        c = lifting.analyze(x, "haar", levels=2, kernel=kernel)
+        y = lifting.synthesize(c._replace(approx=jnp.sin(c.approx)), "haar", kernel=kernel)
+        return jnp.sum(jnp.tanh(c.details[1]) * w) + jnp.sum(y**2)
+
+    g = jax.grad(loss)(x, "pallas")
+    np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(loss)(x, "xla")), atol=1e-5)
+    eps = 1e-2
+    for idx in [(0, 0, 0), (1, 17, 3), (0, 31, 2)]:
+        e = jnp.zeros_like(x).at[idx].set(eps)
+        fd = (loss(x + e, "pallas") - loss(x - e, "pallas")) / (2 * eps)
+        np.testing.assert_allclose(g[idx], fd, rtol=2e-3, atol=2e-3)
+
+
+def test_pallas_under_jit_and_vmap_and_in_bf16():
+    x = signal(3, 2, 32, 4)
+    f = jax.jit(jax.vmap(lambda y: lifting.analyze(y, "haar", levels=2, kernel="pallas").approx))
+    ref = lifting.analyze(x, "haar", levels=2, kernel="xla").approx
+    np.testing.assert_allclose(np.asarray(f(x)), np.asarray(ref), rtol=1e-6, atol=1e-6)
+    xb = x.astype(jnp.bfloat16)
+    c = lifting.analyze(xb, "haar", levels=2, kernel="pallas")
+    assert all(leaf.dtype == jnp.bfloat16 for leaf in jax.tree.leaves(c))
+    back = lifting.synthesize(c, "haar", kernel="pallas")
+    assert back.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(back, np.float32), np.asarray(xb, np.float32),
+                               atol=0.1)
+
+
+def _has_pallas_call(fn, *args) -> bool:
+    return "pallas_call" in str(jax.make_jaxpr(fn)(*args))
+
+
+def test_auto_uses_the_kernels_only_on_a_gpu_and_only_where_they_apply():
+    x = signal(2, 32, 4)
+    run = lambda kernel, wavelet="haar": (  # noqa: E731
+        lambda y: lifting.analyze(y, wavelet, levels=2, kernel=kernel)
+    )
+    assert _has_pallas_call(run("pallas"), x)
+    assert not _has_pallas_call(run("xla"), x)
+    assert _has_pallas_call(run("auto"), x) == (jax.default_backend() == "gpu")
+    assert not _has_pallas_call(run("auto", "db2"), x)  # db2's steps reach across blocks
+    assert not _has_pallas_call(run("auto"), signal(2, 32, 3))  # 3 channels: not a power of 2
+
+
+@pytest.mark.parametrize(
+    "wavelet,shape,levels,kwargs,match",
+    [
+        ("db2", (2, 32, 4), 2, {}, "reach across blocks"),
+        ("cdf53", (2, 32, 4), 2, {}, "reach across blocks"),
+        ("haar", (2, 32, 3), 2, {}, "power of two"),
+        ("haar", (2, 34, 4), 2, {"mode": "causal"}, "not divisible"),
+        ("haar", (2, 1024, 4), 9, {}, "block limit"),
+    ],
+)
+def test_pallas_refuses_what_it_cannot_run(wavelet, shape, levels, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        lifting.analyze(signal(*shape), wavelet, levels=levels, kernel="pallas", **kwargs)
+
+
+def test_unknown_kernel_and_float64_are_refused():
+    with pytest.raises(ValueError, match="unknown kernel"):
+        lifting.analyze(signal(2, 32, 4), "haar", levels=2, kernel="cuda")
+    with jax.enable_x64(True):
+        x = jnp.asarray(RNG.normal(size=(2, 32, 4)))
+        with pytest.raises(ValueError, match="dtype float64"):
+            lifting.analyze(x, "haar", levels=2, kernel="pallas")
+        # auto falls back to XLA for float64
+        assert lifting.analyze(x, "haar", levels=2).approx.dtype == jnp.float64
+
+
+def test_tiles_are_powers_of_two_that_divide_the_array():
+    for t, c, levels in [(4096, 64, 4), (48, 4, 4), (64, 128, 2), (512, 1, 8)]:
+        p, m, cb = lifting_kernels._tiles(t, c, levels)
+        assert p == 2**levels and (t // p) % m == 0 and c % cb == 0
+        assert all(v & (v - 1) == 0 for v in (m, cb))
+        assert p * m * cb <= lifting_kernels._TILE
