@@ -46,12 +46,13 @@ DP_TRUNKS = {
 
 def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
               precision: str | None = None, trunk: str = "dp-t",
-              dtype: str | None = None) -> tuple[Policy, dict]:
+              dtype: str | None = None, gelu: str | None = None) -> tuple[Policy, dict]:
     """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
     sampling with `sampler`-`steps`.
 
-    `precision`, `dtype`: the network's matmul algorithm and compute dtype at sampling time
-    (`DiffusionConfig.inference_precision` and `inference_dtype`; None: JAX's default, float32).
+    `precision`, `dtype`, `gelu`: the network's matmul algorithm, compute dtype and GELU form
+    at sampling time (`DiffusionConfig.inference_precision`, `inference_dtype`,
+    `inference_gelu`; None: JAX's default, float32, the trained GELU).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -62,7 +63,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     _, quick_cfg, paper_cfg = DP_TRUNKS[trunk]
     base = quick_cfg() if quick else paper_cfg()
     cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
-                              inference_precision=precision, inference_dtype=dtype)
+                              inference_precision=precision, inference_dtype=dtype,
+                              inference_gelu=gelu)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> dict:
     params = None
     for sampler, steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, steps, params, args.precision,
-                                   args.trunk, args.dtype)
+                                   args.trunk, args.dtype, args.gelu)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
@@ -106,13 +108,14 @@ def run(args: argparse.Namespace) -> dict:
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, "precision": args.precision, "dtype": args.dtype,
+            "gelu": args.gelu,
             "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
     contacts = result.get("max_contacts") or "all"
-    numerics = numerics_label(result.get("precision"), result.get("dtype"))
+    numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"))
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), "
              f"contact rows {contacts}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"

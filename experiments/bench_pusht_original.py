@@ -251,10 +251,10 @@ def run(args: argparse.Namespace) -> dict:
         from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision,
-                                   args.trunk, args.dtype)
+                                   args.trunk, args.dtype, args.gelu)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
-        extras = [x for x in (args.precision, args.dtype) if x]
+        extras = [x for x in (args.precision, args.dtype, args.gelu and f"{args.gelu} GELU") if x]
         if extras:
             label += f" ({', '.join(extras)})"
         for n in args.dp_envs:

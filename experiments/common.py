@@ -102,8 +102,8 @@ def sampler_arg(s: str) -> tuple[str, int]:
 
 
 def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
-    """Add `{prefix}precision` and `{prefix}dtype` (dests `precision`, `dtype`): a DP
-    network's matmul algorithm and compute dtype at sampling time."""
+    """Add `{prefix}precision`, `{prefix}dtype` and `{prefix}gelu` (dests `precision`, `dtype`,
+    `gelu`): a DP network's matmul algorithm, compute dtype and GELU form at sampling time."""
     p.add_argument(f"{prefix}precision", default=None, dest="precision", metavar="PRESET",
                    help="matmul algorithm of the policy network at sampling time, a "
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
@@ -113,11 +113,17 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                    help="compute dtype of the policy network at sampling time, e.g. bfloat16 "
                         "(DiffusionConfig.inference_dtype; default float32); changes the "
                         "policy's numerics")
+    p.add_argument(f"{prefix}gelu", default=None, dest="gelu", choices=["erf", "tanh"],
+                   help="GELU form of the DP-T network at sampling time: tanh, the "
+                        "approximation XLA fuses into the matmul on a GPU "
+                        "(DiffusionConfig.inference_gelu; default: the trained erf form); "
+                        "changes the policy's numerics")
 
 
-def numerics_label(precision: str | None, dtype: str | None) -> str:
+def numerics_label(precision: str | None, dtype: str | None, gelu: str | None = None) -> str:
     """'matmuls default, float32'-style words for a DP network's sampling numerics."""
-    return f"matmuls {precision or 'default'}, {dtype or 'float32'}"
+    label = f"matmuls {precision or 'default'}, {dtype or 'float32'}"
+    return label + (f", {gelu} GELU" if gelu else "")
 
 
 def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:

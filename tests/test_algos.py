@@ -269,6 +269,23 @@ def test_inference_dtype_runs_every_sampling_matmul_in_bf16_only(trunk):
     assert n > 0 and bf16 == 0
 
 
+def test_inference_gelu_swaps_the_sampling_networks_gelu_only():
+    """inference_gelu='tanh': `act`'s decoder layers use GELU's tanh form (no erf left), the
+    loss keeps the exact erf form, and the actions stay next to the exact form's."""
+    with pytest.raises(ValueError, match="gelu"):
+        diffusion.DiffusionConfig(inference_gelu="fast")
+    with pytest.raises(ValueError, match="gelu"):
+        diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["wavelet"], horizon=4, n_action_steps=2,
+                                  inference_gelu="tanh")
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss("tdiff", inference_gelu="tanh")
+    e_act, e_params, _, exact_hlo, exact_loss_hlo = _sampling_and_loss("tdiff")
+    erf = lambda hlo: hlo.count("chlo.erf") - hlo.count("chlo.erf_inv")  # noqa: E731 (not the sampler's normal draws)
+    assert erf(exact_hlo) > 0 and erf(act_hlo) == 0
+    assert erf(loss_hlo) == erf(exact_loss_hlo) > 0
+    a, b = np.asarray(act(params, o)), np.asarray(e_act(e_params, o))
+    assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.05 * (np.abs(b).max() + 1)
+
+
 # ----------------------------------------------------------------------------- VQ-BeT
 
 from wpjax.algos import vqbet  # noqa: E402

@@ -134,6 +134,13 @@ def test_numerics_flags_reach_the_policy():
         assert policy.config.inference_dtype == "bfloat16"
     assert common.numerics_label(None, None) == "matmuls default, float32"
     assert common.numerics_label("BF16_BF16_F32", "bfloat16") == "matmuls BF16_BF16_F32, bfloat16"
+    for parser, flag in ((bench_eval.parser(), "--gelu"), (profile_eval.parser(), "--gelu"),
+                         (bench_pusht_original.parser(), "--dp-gelu")):
+        args = parser.parse_args([flag, "tanh"])
+        policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, gelu=args.gelu)
+        assert policy.config.inference_gelu == "tanh"
+        assert parser.parse_args([]).gelu is None
+    assert common.numerics_label(None, "bfloat16", "tanh") == "matmuls default, bfloat16, tanh GELU"
 
 
 def test_bench_eval_trunk_picks_the_policy_in_the_loop():

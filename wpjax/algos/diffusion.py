@@ -11,7 +11,9 @@ Inference: DDPM (fixed_small variance, clip_sample) or DDIM (eta configurable) o
 `inference_precision` (e.g. "BF16_BF16_F32") sets the matmul algorithm of the network's
 calls at sampling time only; `inference_dtype="bfloat16"` runs those calls wholly in bf16
 (parameters cast once per policy call, activations bf16, LayerNorm statistics in f32) while
-the sampler's own update stays float32. Training and the loss keep float32 and JAX's default.
+the sampler's own update stays float32; `inference_gelu="tanh"` samples the DP-T trunk with
+GELU's tanh form, which XLA fuses into the matmul before it on a GPU. Training and the loss
+keep float32, JAX's default and the exact GELU.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from wpjax.algos.base import (
     wavelet_aux_losses,
 )
 from wpjax.nn import DPWaveletConfig, TDiffConfig
+from wpjax.nn.blocks import gelu_is_tanh
 
 __all__ = [
     "DiffusionConfig",
@@ -85,8 +88,20 @@ class DiffusionConfig:
     # DP-T's sampling on a GPU (1.59x faster sampling at 16,384 envs on an H200: BENCHMARKS);
     # changes the numerics (BENCHMARKS.md, GPU session 5, has the check against float32).
     inference_dtype: str | None = None
+    # GELU form of the trunk at sampling time: None keeps the trained one; "tanh" samples with
+    # its approximation (the DP-T trunk's `gelu` field), which XLA fuses into the matmul before
+    # it on a GPU. Same parameters; changes the numerics (1.13x faster DP-T sampling in bf16 at
+    # 16,384 envs on an H100, actions within 0.08 of the exact form's: BENCHMARKS, session 6).
+    inference_gelu: str | None = None
 
     def __post_init__(self) -> None:
+        if self.inference_gelu is not None:
+            gelu_is_tanh(self.inference_gelu)
+            if not hasattr(self.trunk, "gelu"):
+                raise ValueError(
+                    f"inference_gelu needs a trunk config with a `gelu` field (TDiffConfig), "
+                    f"got {type(self.trunk).__name__}"
+                )
         if self.inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(
                 f"inference_dtype must be one of {INFERENCE_DTYPES}, got {self.inference_dtype!r}"
@@ -274,9 +289,11 @@ def make_policy(config: DiffusionConfig) -> Policy:
             return contextlib.nullcontext()
         return jax.default_matmul_precision(config.inference_precision)
 
-    def trunk_for(obs_dim: int, a_dim: int):
-        return build_trunk(config.trunk, action_dim=a_dim, obs_dim=obs_dim, horizon=h,
-                           n_obs_steps=to)
+    def trunk_for(obs_dim: int, a_dim: int, sampling: bool = False):
+        cfg = config.trunk
+        if sampling and config.inference_gelu is not None:
+            cfg = dataclasses.replace(cfg, gelu=config.inference_gelu)
+        return build_trunk(cfg, action_dim=a_dim, obs_dim=obs_dim, horizon=h, n_obs_steps=to)
 
     def init(key: jax.Array, dataset: wdata.EpisodeDataset) -> dict:
         """Normalisers (obs, action) from data, trunk params."""
@@ -314,7 +331,7 @@ def make_policy(config: DiffusionConfig) -> Policy:
         a_dim = aux_p["action_norm"].scale.shape[0]
         check_obs_history(obs_history, to, aux_p["obs_norm"].scale.shape[0])
         cond = aux_p["obs_norm"].normalize(obs_history)[None]
-        trunk = trunk_for(cond.shape[-1], a_dim)
+        trunk = trunk_for(cond.shape[-1], a_dim, sampling=True)
         net = params["net"]
         if config.inference_dtype is not None:
             dt = jnp.dtype(config.inference_dtype)

@@ -49,6 +49,16 @@ def layer_norm(name: str | None = None) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=1e-5, name=name)
 
 
+GELUS = ("erf", "tanh")
+
+
+def gelu_is_tanh(gelu: str) -> bool:
+    """True for GELU's tanh approximation, False for the exact erf form; else a ValueError."""
+    if gelu not in GELUS:
+        raise ValueError(f"gelu must be one of {GELUS}, got {gelu!r}")
+    return gelu == "tanh"
+
+
 def causal_mask(t: int) -> jax.Array:
     """Boolean `(T, T)` mask, True where query t may attend key s, i.e. s <= t."""
     return jnp.tril(jnp.ones((t, t), dtype=bool))
@@ -192,12 +202,15 @@ class DecoderLayer(nn.Module):
 
     x + drop(SA(LN1 x, mask)); x + drop(CA(LN2 x, memory, memory_mask)); x + FFN(LN3 x) with
     FFN = Linear(4C) -> GELU -> drop -> Linear(C) -> drop; memory is not normalised (as torch).
-    Every dropout, attention weights included, uses `pdrop` (DP's p_drop_attn).
+    Every dropout, attention weights included, uses `pdrop` (DP's p_drop_attn). `gelu` is
+    torch's exact ``"erf"`` form, or ``"tanh"``: its approximation, which XLA fuses into the
+    `fc` matmul on a GPU (cuBLASLt epilogue) instead of a pass over the 4C-wide activations.
     """
 
     n_embd: int
     n_head: int
     pdrop: float = 0.1
+    gelu: str = "erf"
 
     @nn.compact
     def __call__(
@@ -220,7 +233,8 @@ class DecoderLayer(nn.Module):
             layer_norm("ln2")(x), memory, mem_mask, deterministic=deterministic
         )
         h = dense(4 * self.n_embd, name="fc")(layer_norm("ln3")(x))
-        h = nn.Dropout(p)(nn.gelu(h, approximate=False), deterministic=deterministic)
+        h = nn.gelu(h, approximate=gelu_is_tanh(self.gelu))
+        h = nn.Dropout(p)(h, deterministic=deterministic)
         h = nn.Dropout(p)(dense(self.n_embd, name="out")(h), deterministic=deterministic)
         return x + h
 

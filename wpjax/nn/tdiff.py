@@ -21,6 +21,7 @@ from wpjax.nn.blocks import (
     WaveletAux,
     causal_mask,
     dense,
+    gelu_is_tanh,
     layer_norm,
     memory_mask,
 )
@@ -116,8 +117,13 @@ class TDiffConfig:
     p_drop_emb: float = 0.0
     p_drop_attn: float = 0.01
     causal_attn: bool = True
+    # GELU between the decoder layers' fc and out: "erf" (torch's exact form, DP's) or "tanh"
+    # (its approximation, fused into the matmul on a GPU; DiffusionConfig.inference_gelu sets
+    # it for sampling only)
+    gelu: str = "erf"
 
     def __post_init__(self) -> None:
+        gelu_is_tanh(self.gelu)
         for name in ("action_dim", "obs_dim", "horizon", "n_obs_steps", "n_layer", "n_head"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -164,7 +170,7 @@ class TransformerForDiffusion(nn.Module):
         )
         mask, mem_mask = dp_masks(x.shape[1], memory.shape[1], cfg.causal_attn)
         for i in range(cfg.n_layer):
-            x = DecoderLayer(cfg.n_emb, cfg.n_head, cfg.p_drop_attn, name=f"layer_{i}")(
+            x = DecoderLayer(cfg.n_emb, cfg.n_head, cfg.p_drop_attn, cfg.gelu, name=f"layer_{i}")(
                 x, memory, mask, mem_mask, deterministic=deterministic
             )
         out = dense(cfg.action_dim, name="head")(layer_norm("ln_f")(x))
