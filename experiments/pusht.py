@@ -59,6 +59,9 @@ class PushTPreset:
     eval_sampler: str = "ddim"
     eval_steps: int = 10
     eval_dtype: str | None = None  # DiffusionConfig.inference_dtype of the evaluation (None: f32)
+    # DiffusionConfig.inference_gelu of the evaluation, for the trunks that have a `gelu` field
+    # (DP-T; None: the trained erf form)
+    eval_gelu: str | None = None
     expert_batch: int = 32
     n_record: int = 4
 
@@ -258,16 +261,24 @@ def draw_pusht(ax: Any, state5: np.ndarray) -> None:
 # ----------------------------------------------------------------------------- run
 
 
+def _eval_gelu(cfg: diffusion.DiffusionConfig, preset: PushTPreset) -> str | None:
+    """The evaluation's GELU form for `cfg`: `preset.eval_gelu` where the trunk has one."""
+    return preset.eval_gelu if hasattr(cfg.trunk, "gelu") else None
+
+
 def _eval_policy(cfg: diffusion.DiffusionConfig, preset: PushTPreset):
     return diffusion.make_policy(dataclasses.replace(
         cfg, sampler=preset.eval_sampler, num_inference_steps=preset.eval_steps,
-        inference_dtype=preset.eval_dtype))
+        inference_dtype=preset.eval_dtype, inference_gelu=_eval_gelu(cfg, preset)))
 
 
-def _sampler_name(preset: PushTPreset) -> str:
-    """'ddim-10' or, with an evaluation dtype, 'ddim-10 bfloat16' (also eval.npz's key)."""
+def _sampler_name(preset: PushTPreset, cfg: diffusion.DiffusionConfig | None = None) -> str:
+    """'ddim-10', with an evaluation dtype 'ddim-10 bfloat16', with `cfg`'s evaluation GELU
+    'ddim-10 tanh-gelu' (also eval.npz's key)."""
     name = f"{preset.eval_sampler}-{preset.eval_steps}"
-    return f"{name} {preset.eval_dtype}" if preset.eval_dtype else name
+    name = f"{name} {preset.eval_dtype}" if preset.eval_dtype else name
+    gelu = _eval_gelu(cfg, preset) if cfg is not None else None
+    return f"{name} {gelu}-gelu" if gelu else name
 
 
 def run(args: argparse.Namespace) -> Path:
@@ -284,6 +295,8 @@ def run(args: argparse.Namespace) -> Path:
                                      eval_steps=args.eval_sampler[1])
     if args.eval_dtype is not None:
         preset = dataclasses.replace(preset, eval_dtype=args.eval_dtype)
+    if args.eval_gelu is not None:
+        preset = dataclasses.replace(preset, eval_gelu=args.eval_gelu)
     methods = args.methods or [m for m, _ in preset.policies]
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
@@ -312,7 +325,7 @@ def run(args: argparse.Namespace) -> Path:
         mdir = run_dir / method
         curves[METHOD_NAMES[method]] = mdir / "metrics.jsonl"
         meta = dict(n_envs=n_envs, seeds=seeds, steps=preset.train.steps,
-                    sampler=_sampler_name(preset))
+                    sampler=_sampler_name(preset, cfg))
         res = load_eval(mdir / "eval.npz", **meta) if args.resume else None
         if res is not None:
             print(f"{METHOD_NAMES[method]}: evaluated before, reusing {mdir / 'eval.npz'}",
@@ -331,7 +344,7 @@ def run(args: argparse.Namespace) -> Path:
             return run_dir
         params = fr.trainer.eval_params(fr.states)
         print(f"evaluating {METHOD_NAMES[method]} on {n_envs} + {preset.n_protocol} envs "
-              f"x {len(seeds)} seeds ({_sampler_name(preset)}) ...", flush=True)
+              f"x {len(seeds)} seeds ({_sampler_name(preset, cfg)}) ...", flush=True)
         t_eval = time.time()
         res = evaluate_method(env, _eval_policy(cfg, preset), params, preset, n_envs=n_envs,
                               key=jax.random.PRNGKey(args.eval_seed))
@@ -415,6 +428,11 @@ def parser() -> argparse.ArgumentParser:
                    help="compute dtype of the policy network while evaluating (default "
                         "float32; bfloat16 samples faster on a GPU and changes the numerics, "
                         "docs/algorithms.md); with --resume only the evaluation reruns")
+    p.add_argument("--eval-gelu", choices=["erf", "tanh"], default=None, dest="eval_gelu",
+                   help="GELU form of DP-T's network while evaluating: tanh, the approximation "
+                        "that samples faster on a GPU (DiffusionConfig.inference_gelu; default: "
+                        "the trained erf form; DP-Wavelet keeps its own); with --resume only "
+                        "the evaluation reruns")
     return p
 
 

@@ -19,7 +19,10 @@ of analysis is synthesis of the cotangent and vice versa (a `jax.custom_vjp`; fo
 
 Layout: ``x (B, T, C)`` is viewed as ``(B, T / P, P, C)`` (free), and each program handles a
 tile of ``m`` blocks by ``cb`` channels; level ``l``'s details view as ``(B, T / P, P / 2**l,
-C)``. On a CPU the kernels run in Pallas' interpreter (slow; for tests).
+C)``. On a CPU the kernels run in Pallas' interpreter (slow; for tests). They compile through
+Pallas' Triton backend, which jax 0.11 deprecated; where a jax no longer has it, they go
+through Pallas' default GPU backend, Mosaic GPU, which timed the same round trip within 1%
+(H100, BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -31,13 +34,19 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as pltriton
+
+try:  # Pallas' Triton backend (deprecated since jax 0.11); else its default, Mosaic GPU
+    from jax.experimental.pallas import triton as pltriton
+except ImportError:  # pragma: no cover - a jax without the Triton backend
+    pltriton = None
 
 # (target, coefficient) per lifting step: "o" does o += c * e, "e" does e += c * o
 PointwiseSteps = tuple[tuple[str, float], ...]
 
-MAX_BLOCK = 256  # samples per block (2**levels) the kernels take: 16 phases fit in registers
-_TILE = 16384  # elements per program (blocks x block length x channels); measured at 16x16x64
+# Samples per block (2**levels) the kernels take. A program's tile stays within _TILE elements
+# whatever the block length (fewer blocks per program for longer blocks); timed at 16 (4 levels).
+MAX_BLOCK = 256
+_TILE = 16384  # elements per program (blocks x block length x channels); timed at 16 x 16 x 64
 _DTYPES = (jnp.float32, jnp.bfloat16, jnp.float16)
 
 
@@ -101,7 +110,10 @@ def _call(kernel, ins, out_shapes, block_rows, m, cb, grid, interpret):
         in_specs=[spec(r) for r in block_rows[0]],
         out_specs=[spec(r) for r in block_rows[1]],
         interpret=interpret,
-        compiler_params=None if interpret else pltriton.CompilerParams(num_warps=4, num_stages=1),
+        compiler_params=(
+            None if interpret or pltriton is None
+            else pltriton.CompilerParams(num_warps=4, num_stages=1)
+        ),
     )(*ins)
 
 

@@ -91,7 +91,8 @@ class DiffusionConfig:
     # GELU form of the trunk at sampling time: None keeps the trained one; "tanh" samples with
     # its approximation (the DP-T trunk's `gelu` field), which XLA fuses into the matmul before
     # it on a GPU. Same parameters; changes the numerics (1.13x faster DP-T sampling in bf16 at
-    # 16,384 envs on an H100, actions within 0.08 of the exact form's: BENCHMARKS, session 6).
+    # 16,384 envs on an H100; actions in [-1, 1] moved by at most 0.075 on untrained weights:
+    # BENCHMARKS.md, GPU session 6).
     inference_gelu: str | None = None
 
     def __post_init__(self) -> None:
