@@ -30,6 +30,8 @@ On a GPU, classical Haar (length divisible by ``2**levels``, channels a power of
 one-pass Pallas kernels (`wpjax.lifting_kernels`): the same coefficients (to float
 rounding), at the speed of a copy instead of one pass per level. ``kernel="xla"`` forces the
 fused-XLA path, ``kernel="pallas"`` the kernels (on a CPU through Pallas' interpreter).
+``"auto"`` follows `jax.default_backend()`: for arrays placed on another platform than the
+default one, pass ``kernel="xla"``.
 """
 
 from __future__ import annotations
