@@ -55,6 +55,11 @@ def test_pallas_gradients_match_finite_differences_and_xla():
 
     g = jax.grad(loss)(x, "pallas")
     np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(loss)(x, "xla")), atol=1e-5)
+    vg = jax.vmap(jax.grad(loss), (0, None))
+    np.testing.assert_allclose(np.asarray(vg(x[:, None], "pallas")),
+                               np.asarray(vg(x[:, None], "xla")), atol=1e-5)
+    with pytest.raises(TypeError, match="forward-mode"):  # documented: use kernel="xla" for jvp
+        jax.jvp(lambda y: loss(y, "pallas"), (x,), (x,))
     eps = 1e-2
     for idx in [(0, 0, 0), (1, 17, 3), (0, 31, 2)]:
         e = jnp.zeros_like(x).at[idx].set(eps)
