@@ -133,7 +133,8 @@ def run(args: argparse.Namespace) -> list[dict]:
         has_baselines = wavelet in ("haar", "db2")
         # jaxwt's jitted round trip, built once per wavelet (None: skipped or not installed)
         jw = _jaxwt_roundtrip(wavelet, args.levels, args.time) if args.jaxwt else None
-        for mode, kernel in _paths(wavelet, args, x):
+        paths = _paths(wavelet, args, x)
+        for mode, kernel in paths:
 
             def analyze(x, wavelet=wavelet, mode=mode, kernel=kernel):
                 return lifting.analyze(x, wavelet, levels=args.levels, mode=mode, kernel=kernel)
@@ -171,8 +172,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                 "jaxwt_max_err": None,
             }
             # baselines once per (wavelet, mode), next to the first (default) path's row
-            baseline = has_baselines and mode == "periodization" and kernel == _paths(
-                wavelet, args, x)[0][1]
+            baseline = has_baselines and mode == "periodization" and kernel == paths[0][1]
             if args.pywt and baseline:
                 pw = _pywt_seconds(x_np, wavelet, args.levels, max(3, args.repeats // 4))
                 row["pywt_ms"] = 1e3 * pw

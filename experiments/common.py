@@ -113,7 +113,8 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                    help="compute dtype of the policy network at sampling time, e.g. bfloat16 "
                         "(DiffusionConfig.inference_dtype; default float32); changes the "
                         "policy's numerics")
-    p.add_argument(f"{prefix}gelu", default=None, dest="gelu", choices=["erf", "tanh"],
+    p.add_argument(f"{prefix}gelu", default=None, dest="gelu",
+                   choices=["erf", "tanh"],  # wpjax.nn.blocks.GELUS
                    help="GELU form of the DP-T network at sampling time: tanh, the "
                         "approximation XLA fuses into the matmul on a GPU "
                         "(DiffusionConfig.inference_gelu; default: the trained erf form); "

@@ -38,6 +38,7 @@ from experiments import common
 from wpjax import data as wdata
 from wpjax.algos import diffusion
 from wpjax.nn import DPWaveletConfig, TDiffConfig
+from wpjax.nn.blocks import GELUS
 from wpjax.train import TrainConfig, fit
 
 METHOD_NAMES = {"dp_t": "DP-Transformer", "dp_wavelet": "DP-Wavelet"}
@@ -428,7 +429,7 @@ def parser() -> argparse.ArgumentParser:
                    help="compute dtype of the policy network while evaluating (default "
                         "float32; bfloat16 samples faster on a GPU and changes the numerics, "
                         "docs/algorithms.md); with --resume only the evaluation reruns")
-    p.add_argument("--eval-gelu", choices=["erf", "tanh"], default=None, dest="eval_gelu",
+    p.add_argument("--eval-gelu", choices=list(GELUS), default=None, dest="eval_gelu",
                    help="GELU form of DP-T's network while evaluating: tanh, the approximation "
                         "that samples faster on a GPU (DiffusionConfig.inference_gelu; default: "
                         "the trained erf form; DP-Wavelet keeps its own); with --resume only "

@@ -188,19 +188,17 @@ def _analyze_bwd(steps, scale_e, scale_o, levels, interpret, _, ct):
 _analyze_op.defvjp(_analyze_fwd, _analyze_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
-def _synthesize_op(approx, details, steps, scale_e, scale_o, interpret):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6))
+def _synthesize_op(approx, details, steps, scale_e, scale_o, levels, interpret):
     return _synthesize(approx, tuple(details), steps, scale_e, scale_o, interpret)
 
 
-def _synthesize_fwd(approx, details, steps, scale_e, scale_o, interpret):
-    # the zero-size residual carries the level count to the backward pass as a shape
-    levels = jnp.zeros((len(details), 0), approx.dtype)
-    return _synthesize(approx, tuple(details), steps, scale_e, scale_o, interpret), levels
+def _synthesize_fwd(approx, details, steps, scale_e, scale_o, levels, interpret):
+    return _synthesize(approx, tuple(details), steps, scale_e, scale_o, interpret), None
 
 
-def _synthesize_bwd(steps, scale_e, scale_o, interpret, levels, ct):
-    return _analyze(ct, steps, scale_e, scale_o, levels.shape[0], interpret)
+def _synthesize_bwd(steps, scale_e, scale_o, levels, interpret, _, ct):
+    return _analyze(ct, steps, scale_e, scale_o, levels, interpret)
 
 
 _synthesize_op.defvjp(_synthesize_fwd, _synthesize_bwd)
@@ -223,4 +221,5 @@ def synthesize(
     scale_o: float, interpret: bool,
 ) -> jax.Array:
     """Inverse of `analyze`: `approx (..., T / 2**L, C)` and `details` -> `x (..., T, C)`."""
-    return _synthesize_op(approx, tuple(details), steps, scale_e, scale_o, interpret)
+    details = tuple(details)
+    return _synthesize_op(approx, details, steps, scale_e, scale_o, len(details), interpret)
