@@ -93,13 +93,13 @@ def _jaxwt_roundtrip(wavelet: str, levels: int, length: int):
 def _paths(wavelet: str, args: argparse.Namespace, x: jax.Array) -> list[tuple[str, str]]:
     """(mode, kernel) rows for `wavelet`: each of `--kernels`, resolved ("auto" becomes the
     path `lifting` picks here: "pallas" or "xla"), once each; "pallas" is left out where the
-    kernels do not apply (e.g. db2)."""
+    kernels do not apply (e.g. db2 causal, cdf97)."""
     scheme = lifting.WAVELETS[wavelet]
     rows = []
     for mode in args.modes:
         for k in args.kernels:
             try:
-                pallas = lifting._use_pallas(k, scheme, x.shape, args.levels, x.dtype)
+                pallas = lifting._use_pallas(k, scheme, x.shape, args.levels, x.dtype, mode)
             except ValueError:  # kernel="pallas" where it cannot run
                 continue
             if (mode, "pallas" if pallas else "xla") not in rows:
@@ -243,7 +243,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--kernels", nargs="+", default=["auto", "xla"], choices=list(lifting.KERNELS),
         help="lifting paths to time (default: auto and xla; auto is the one-pass Pallas\n"
-        "kernels for Haar on a GPU, else xla; each path is timed once)",
+        "kernels for Haar and db2 periodization on a GPU, else xla; each path is timed once)",
     )
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median is kept)")
     p.add_argument(

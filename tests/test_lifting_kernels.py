@@ -1,4 +1,4 @@
-"""wpjax.lifting_kernels (one-pass Pallas Haar, interpreted on the CPU) against the XLA path."""
+"""wpjax.lifting_kernels (one-pass Pallas Haar and db2, interpreted on the CPU) against XLA."""
 
 import jax
 import jax.numpy as jnp
@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from wpjax import lifting, lifting_kernels
+
+DB2 = lifting._kernel_spec(lifting.WAVELETS["db2"])
 
 RNG = np.random.default_rng(7)
 
@@ -19,38 +21,72 @@ def signal(*shape, dtype=np.float32):
 CASES = [((2, 64, 8), 3), ((3, 2, 48, 4), 4), ((1, 32, 128), 2), ((64, 1), 1), ((2, 64, 2), 5)]
 
 
-@pytest.mark.parametrize("mode", ["periodization", "causal"])
-@pytest.mark.parametrize("shape,levels", CASES)
-def test_pallas_analysis_equals_xla(shape, levels, mode):
-    """Same operations in the same order: equal up to where each compiler contracts a
-    multiply-add (a few ulps; bit for bit in most cases)."""
-    x = signal(*shape)
-    ours = lifting.analyze(x, "haar", levels=levels, mode=mode, kernel="pallas")
-    ref = lifting.analyze(x, "haar", levels=levels, mode=mode, kernel="xla")
+# (wavelet, mode): Haar's block kernels run both modes (they coincide where T divides by
+# 2**levels); db2's halo kernels run periodization
+PATHS = [("haar", "periodization"), ("haar", "causal"), ("db2", "periodization")]
+
+
+def assert_coeffs_close(ours, ref, tol=1e-6):
     assert jax.tree.structure(ours) == jax.tree.structure(ref)
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
         assert a.shape == b.shape and a.dtype == b.dtype
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=tol, atol=tol)
 
 
+@pytest.mark.parametrize("wavelet,mode", PATHS)
 @pytest.mark.parametrize("shape,levels", CASES)
-def test_pallas_synthesis_inverts_either_path(shape, levels):
+def test_pallas_analysis_equals_xla(shape, levels, wavelet, mode):
+    """Same operations in the same order: equal up to where each compiler contracts a
+    multiply-add (a few ulps; bit for bit in most cases)."""
+    x = signal(*shape)
+    ours = lifting.analyze(x, wavelet, levels=levels, mode=mode, kernel="pallas")
+    assert_coeffs_close(ours, lifting.analyze(x, wavelet, levels=levels, mode=mode, kernel="xla"))
+
+
+@pytest.mark.parametrize("wavelet", ["haar", "db2"])
+@pytest.mark.parametrize("shape,levels", CASES)
+def test_pallas_synthesis_inverts_either_path(shape, levels, wavelet):
     x = signal(*shape)
     for source in ("pallas", "xla"):
-        c = lifting.analyze(x, "haar", levels=levels, kernel=source)
-        back = lifting.synthesize(c, "haar", kernel="pallas")
+        c = lifting.analyze(x, wavelet, levels=levels, kernel=source)
+        back = lifting.synthesize(c, wavelet, kernel="pallas")
         np.testing.assert_allclose(np.asarray(back), np.asarray(x), atol=2e-6)
-        ref = lifting.synthesize(c, "haar", kernel="xla")
+        ref = lifting.synthesize(c, wavelet, kernel="xla")
         np.testing.assert_allclose(np.asarray(back), np.asarray(ref), atol=1e-6)
 
 
-def test_pallas_gradients_match_finite_differences_and_xla():
+@pytest.mark.parametrize("run,lanes", [(16, 8), (32, 4), (8, 16)])
+def test_halo_kernels_with_several_runs_per_signal(run, lanes):
+    """Runs shorter than the signal: halos cross runs and wrap around the period; runs per
+    program span batch rows (tiles from `halo_tiles`)."""
+    x = signal(3, 128, 4)
+    q, m, cb = lifting_kernels.halo_tiles(3, 128, 4, 3, run, lanes)
+    assert (q, m * cb) == (run, lanes) and 128 % q == 0 and (3 * 128 // q) % m == 0
+    ours = lifting_kernels._halo_analyze(x, DB2, 3, True, run=run, lanes=lanes)
+    ref = lifting.analyze(x, "db2", levels=3, kernel="xla")
+    assert_coeffs_close(lifting.Coeffs(*ours), ref)
+    back = lifting_kernels._halo_synthesize(ref.approx, ref.details, DB2, True, run=run,
+                                            lanes=lanes)
+    np.testing.assert_allclose(np.asarray(back), np.asarray(x), atol=2e-6)
+
+
+def test_halo_schedule_covers_every_output_once():
+    for q, levels in [(256, 4), (16, 2)]:
+        order = lifting_kernels._analysis_order(DB2, levels, q)
+        expected = {(lvl, n) for lvl in range(levels) for n in range(q >> (lvl + 1))}
+        expected |= {(levels, n) for n in range(q >> levels)}
+        assert len(order) == len(expected) and set(order) == expected
+        assert sorted(lifting_kernels._synthesis_order(DB2, levels, q)) == list(range(q))
+
+
+@pytest.mark.parametrize("wavelet", ["haar", "db2"])
+def test_pallas_gradients_match_finite_differences_and_xla(wavelet):
     x = signal(2, 32, 4)
     w = signal(2, 8, 4)
 
     def loss(x, kernel):
-        c = lifting.analyze(x, "haar", levels=2, kernel=kernel)
-        y = lifting.synthesize(c._replace(approx=jnp.sin(c.approx)), "haar", kernel=kernel)
+        c = lifting.analyze(x, wavelet, levels=2, kernel=kernel)
+        y = lifting.synthesize(c._replace(approx=jnp.sin(c.approx)), wavelet, kernel=kernel)
         return jnp.sum(jnp.tanh(c.details[1]) * w) + jnp.sum(y**2)
 
     g = jax.grad(loss)(x, "pallas")
@@ -67,15 +103,16 @@ def test_pallas_gradients_match_finite_differences_and_xla():
         np.testing.assert_allclose(g[idx], fd, rtol=2e-3, atol=2e-3)
 
 
-def test_pallas_under_jit_and_vmap_and_in_bf16():
+@pytest.mark.parametrize("wavelet", ["haar", "db2"])
+def test_pallas_under_jit_and_vmap_and_in_bf16(wavelet):
     x = signal(3, 2, 32, 4)
-    f = jax.jit(jax.vmap(lambda y: lifting.analyze(y, "haar", levels=2, kernel="pallas").approx))
-    ref = lifting.analyze(x, "haar", levels=2, kernel="xla").approx
+    f = jax.jit(jax.vmap(lambda y: lifting.analyze(y, wavelet, levels=2, kernel="pallas").approx))
+    ref = lifting.analyze(x, wavelet, levels=2, kernel="xla").approx
     np.testing.assert_allclose(np.asarray(f(x)), np.asarray(ref), rtol=1e-6, atol=1e-6)
     xb = x.astype(jnp.bfloat16)
-    c = lifting.analyze(xb, "haar", levels=2, kernel="pallas")
+    c = lifting.analyze(xb, wavelet, levels=2, kernel="pallas")
     assert all(leaf.dtype == jnp.bfloat16 for leaf in jax.tree.leaves(c))
-    back = lifting.synthesize(c, "haar", kernel="pallas")
+    back = lifting.synthesize(c, wavelet, kernel="pallas")
     assert back.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(back, np.float32), np.asarray(xb, np.float32),
                                atol=0.1)
@@ -93,18 +130,22 @@ def test_auto_uses_the_kernels_only_on_a_gpu_and_only_where_they_apply():
     assert _has_pallas_call(run("pallas"), x)
     assert not _has_pallas_call(run("xla"), x)
     assert _has_pallas_call(run("auto"), x) == (jax.default_backend() == "gpu")
-    assert not _has_pallas_call(run("auto", "db2"), x)  # db2's steps reach across blocks
+    assert _has_pallas_call(run("auto", "db2"), x) == (jax.default_backend() == "gpu")
+    causal_db2 = lambda y: lifting.analyze(y, "db2", levels=2, mode="causal")  # noqa: E731
+    assert not _has_pallas_call(causal_db2, x)  # the halo kernels run periodization only
+    assert not _has_pallas_call(run("auto", "cdf97"), x)  # not orthogonal
     assert not _has_pallas_call(run("auto"), signal(2, 32, 3))  # 3 channels: not a power of 2
 
 
 @pytest.mark.parametrize(
     "wavelet,shape,levels,kwargs,match",
     [
-        ("db2", (2, 32, 4), 2, {}, "reach across blocks"),
-        ("cdf53", (2, 32, 4), 2, {}, "reach across blocks"),
+        ("db2", (2, 32, 4), 2, {"mode": "causal"}, "periodization only"),
+        ("cdf53", (2, 32, 4), 2, {}, "not orthogonal"),
         ("haar", (2, 32, 3), 2, {}, "power of two"),
         ("haar", (2, 34, 4), 2, {"mode": "causal"}, "not divisible"),
         ("haar", (2, 1024, 4), 9, {}, "block limit"),
+        ("db2", (2, 1024, 4), 9, {}, "block limit"),
     ],
 )
 def test_pallas_refuses_what_it_cannot_run(wavelet, shape, levels, kwargs, match):

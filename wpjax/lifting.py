@@ -26,9 +26,10 @@ Three families share one entry point, `analyze` / `synthesize`:
 
 Everything works under `jit`, `vmap` and `grad` and keeps the input dtype.
 
-On a GPU, classical Haar (length divisible by ``2**levels``, channels a power of two) runs as
-one-pass Pallas kernels (`wpjax.lifting_kernels`): the same coefficients (to float
-rounding), at the speed of a copy instead of one pass per level. ``kernel="xla"`` forces the
+On a GPU, classical Haar (either mode) and db2 (periodization) run as one-pass Pallas kernels
+(`wpjax.lifting_kernels`) where the length is divisible by ``2**levels`` (at most 256) and the
+channels are a power of two: the same coefficients (to float rounding), at 83-98% of a
+copy's speed instead of one pass per level. ``kernel="xla"`` forces the
 fused-XLA path, ``kernel="pallas"`` the kernels (on a CPU through Pallas' interpreter).
 ``"auto"`` follows `jax.default_backend()`: for arrays placed on another platform than the
 default one, pass ``kernel="xla"``.
@@ -395,23 +396,24 @@ def _synthesize_classical(
     return s
 
 
-def _use_pallas(kernel: str, scheme: LiftingScheme, shape, levels: int, dtype) -> bool:
+def _use_pallas(
+    kernel: str, scheme: LiftingScheme, shape, levels: int, dtype, mode: str
+) -> bool:
     """Resolve `kernel` for a classical transform: True runs `lifting_kernels`."""
     if kernel not in KERNELS:
         raise ValueError(f"unknown kernel {kernel!r}; choose one of {KERNELS}")
     if kernel == "xla":
         return False
     why = lifting_kernels.unsupported_reason(
-        scheme.steps, scheme.phase, scheme.orthogonal, tuple(shape), levels, dtype
+        _kernel_spec(scheme), scheme.orthogonal, mode, tuple(shape), levels, dtype
     )
     if kernel == "pallas" and why is not None:
         raise ValueError(f"kernel='pallas' cannot run {scheme.name!r} here: {why}; use 'xla'")
     return why is None and (kernel == "pallas" or jax.default_backend() == "gpu")
 
 
-def _pallas_args(scheme: LiftingScheme) -> tuple:
-    interpret = jax.default_backend() == "cpu"
-    return lifting_kernels.pointwise(scheme.steps), scheme.scale_e, scheme.scale_o, interpret
+def _kernel_spec(scheme: LiftingScheme) -> lifting_kernels.Spec:
+    return scheme.steps, scheme.phase, scheme.scale_e, scheme.scale_o
 
 
 def pywt_convention(wavelet: str) -> tuple[float, int]:
@@ -685,9 +687,9 @@ def analyze(
         _check_redundant(x, wavelet)
         return _analyze_redundant(x, wavelet)
     scheme = _check_classical(x, wavelet, levels, mode)
-    if _use_pallas(kernel, scheme, x.shape, levels, x.dtype):
-        steps, scale_e, scale_o, interpret = _pallas_args(scheme)
-        approx, details = lifting_kernels.analyze(x, steps, scale_e, scale_o, levels, interpret)
+    if _use_pallas(kernel, scheme, x.shape, levels, x.dtype, mode):
+        interpret = jax.default_backend() == "cpu"
+        approx, details = lifting_kernels.analyze(x, _kernel_spec(scheme), levels, interpret)
         return Coeffs(approx, details)
     return _analyze_classical(x, wavelet, levels, mode)
 
@@ -734,10 +736,10 @@ def synthesize(
             f"signal of length {length} with {levels} levels (expected {expected})"
         )
     shape = coeffs.approx.shape[:-2] + (length, coeffs.approx.shape[-1])
-    if _use_pallas(kernel, scheme, shape, levels, coeffs.approx.dtype):
-        steps, scale_e, scale_o, interpret = _pallas_args(scheme)
+    if _use_pallas(kernel, scheme, shape, levels, coeffs.approx.dtype, mode):
+        interpret = jax.default_backend() == "cpu"
         return lifting_kernels.synthesize(
-            coeffs.approx, tuple(coeffs.details), steps, scale_e, scale_o, interpret
+            coeffs.approx, tuple(coeffs.details), _kernel_spec(scheme), interpret
         )
     return _synthesize_classical(coeffs, wavelet, mode, lengths)
 

@@ -1,38 +1,49 @@
-"""One-pass Pallas kernels for multi-level lifting with pointwise steps (the Haar wavelet).
+"""One-pass Pallas kernels for multi-level classical lifting (Haar and db2).
 
 XLA runs `wpjax.lifting`'s classical analysis as one fused loop per level: every level reads
 the previous level's approximation back from memory, and XLA cannot fuse outputs of different
 shapes (each level's details) into one kernel. So a 4-level analysis moves about twice the
-bytes it must. When every lifting step's taps sit at offset 0 (Haar: predict ``o -= e``,
-update ``e += o / 2``), a block of ``P = 2**levels`` samples holds everything its
-coefficients need. These kernels read each block of `x` once and write all levels'
-coefficients from registers (synthesis: the reverse), so a round trip runs at the speed of a
-copy. Measured on an H100 (BENCHMARKS.md): 2.4x XLA's round trip at 1 GiB, within 1% of a
-`y = -x` copy.
+bytes it must. These kernels read the signal once and write every level's coefficients from
+registers (synthesis: the reverse). Two kinds:
 
-The kernels do XLA's operations in XLA's order, so the coefficients agree to float rounding
-(where a compiler contracts a multiply-add differently; bit for bit in the benchmark's 1 GiB
-float32 round trip on an H100). Gradients come
-from orthogonality: the transform is an orthogonal linear map, so the vector-Jacobian product
-of analysis is synthesis of the cotangent and vice versa (a `jax.custom_vjp`; forward-mode
-`jvp` is not defined through the kernels).
+* **Block kernels** (Haar: every lifting step's taps at offset 0). A block of
+  ``P = 2**levels`` samples holds everything its coefficients need, so each program lifts
+  whole blocks. Layout: ``x (B, T, C)`` viewed as ``(B, T / P, P, C)`` (free), a program per
+  tile of ``m`` blocks by ``cb`` channels. Measured (BENCHMARKS.md): 2.4x XLA's round trip
+  at 1 GiB on an H100, within 1% of a ``y = -x`` copy (96% of it on an H200).
+* **Halo kernels** (db2, periodization: taps reach neighbouring samples). Each program lifts
+  runs of ``Q`` samples (64 by default) and recomputes the few samples around a run that its
+  coefficients also need: the halo, which grows with the level (db2, 4 levels: the 31
+  samples before a run and the 15 after it). The transform is evaluated on the periodic
+  extension of the signal, so the circular boundary is only a modulo in the load addresses.
+  The lifting graph of a run is built at trace time, memoised, and emitted in the order in
+  which its outputs' inputs arrive, so only a few rows per level are live at once. The graph
+  is unrolled, so compile time grows with the run: on an H200 host a 4-level db2 analysis
+  compiled in 8-10 s at 64 samples and 27 s at 128, which is why runs stay at 64. Measured on
+  an H200 (BENCHMARKS.md): the 1 GiB round trip 2.9x XLA's, 83% of a copy. Needs Pallas'
+  Triton backend (its loads gather rows by address).
 
-Layout: ``x (B, T, C)`` is viewed as ``(B, T / P, P, C)`` (free), and each program handles a
-tile of ``m`` blocks by ``cb`` channels; level ``l``'s details view as ``(B, T / P, P / 2**l,
-C)``. On a CPU the kernels run in Pallas' interpreter (slow; for tests). They compile through
-Pallas' Triton backend, which jax 0.11 deprecated; where a jax no longer has it, they go
-through Pallas' default GPU backend, Mosaic GPU, which timed the same round trip within 1%
-(H100, BENCHMARKS.md).
+Both do XLA's operations in XLA's order, so the coefficients agree to float rounding (where a
+compiler contracts a multiply-add differently). Gradients come from orthogonality: the
+transform is an orthogonal linear map, so the vector-Jacobian product of analysis is
+synthesis of the cotangent and vice versa (a `jax.custom_vjp`; forward-mode `jvp` is not
+defined through the kernels).
+
+On a CPU the kernels run in Pallas' interpreter (slow; for tests). They compile through
+Pallas' Triton backend, which jax 0.11 deprecated; where a jax no longer has it, the block
+kernels go through Pallas' default GPU backend, Mosaic GPU (timed within 1% on an H100), and
+the halo kernels are not offered.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jax.experimental import pallas as pl
 
 try:  # Pallas' Triton backend (deprecated since jax 0.11); else its default, Mosaic GPU
@@ -40,29 +51,44 @@ try:  # Pallas' Triton backend (deprecated since jax 0.11); else its default, Mo
 except ImportError:  # pragma: no cover - a jax without the Triton backend
     pltriton = None
 
-# (target, coefficient) per lifting step: "o" does o += c * e, "e" does e += c * o
-PointwiseSteps = tuple[tuple[str, float], ...]
+# A lifting step: (target, ((offset, coefficient), ...)); "o" does o[n] += sum c e[n + k],
+# "e" does e[n] += sum c o[n + k] (`wpjax.lifting.LiftingScheme.steps`)
+Steps = tuple[tuple[str, tuple[tuple[int, float], ...]], ...]
+# (steps, phase, scale_e, scale_o): a `LiftingScheme` without its name
+Spec = tuple[Steps, int, float, float]
 
-# Samples per block (2**levels) the kernels take. A program's tile stays within _TILE elements
-# whatever the block length (fewer blocks per program for longer blocks); timed at 16 (4 levels).
+# Most samples per block (2**levels) the kernels take. A block kernel's tile stays within _TILE
+# elements whatever the block length (fewer blocks per program for longer blocks); timed at
+# 16 (4 levels). Halo kernels: the halo grows as 2**levels (db2 at 8 levels reads 4x a run).
 MAX_BLOCK = 256
 _TILE = 16384  # elements per program (blocks x block length x channels); timed at 16 x 16 x 64
 _DTYPES = (jnp.float32, jnp.bfloat16, jnp.float16)
+# Halo kernels: samples per run (longer runs recompute less halo but compile much longer), and
+# lanes (runs x channels) per row of a program, two per thread at _HALO_WARPS warps. Timed on
+# an H200 for a 4-level db2 of (1024, 4096, 64) float32 against runs of 16-128 samples, 64-512
+# lanes and 2-8 warps (BENCHMARKS.md, "GPU session 7").
+HALO_RUN = 64
+HALO_LANES = 256
+_HALO_WARPS = 4
+
+
+def is_pointwise(steps: Steps, phase: int) -> bool:
+    """Whether every tap sits at offset 0 with phase 0 (the block kernels' case: Haar)."""
+    return phase == 0 and all(k == 0 for _, taps in steps for k, _ in taps)
 
 
 def unsupported_reason(
-    steps: Sequence[tuple[str, Sequence[tuple[int, float]]]],
-    phase: int,
-    orthogonal: bool,
-    shape: tuple[int, ...],
-    levels: int,
-    dtype,
+    spec: Spec, orthogonal: bool, mode: str, shape: tuple[int, ...], levels: int, dtype
 ) -> str | None:
     """Why the kernels cannot run this transform (None when they can)."""
-    if phase != 0 or any(k != 0 for _, taps in steps for k, _ in taps):
-        return "the wavelet's lifting steps reach across blocks (only pointwise steps: haar)"
+    steps, phase = spec[0], spec[1]
+    pointwise = is_pointwise(steps, phase)
     if not orthogonal:
         return "the wavelet is not orthogonal (the kernels' gradient needs it)"
+    if not pointwise and mode != "periodization":
+        return f"mode {mode!r}: the halo kernels (taps across samples) run periodization only"
+    if not pointwise and pltriton is None and jax.default_backend() == "gpu":
+        return "the halo kernels need Pallas' Triton backend, which this jax lacks"
     t, c = shape[-2], shape[-1]
     if 2**levels > MAX_BLOCK:
         return f"2**levels = {2**levels} is over the kernels' block limit {MAX_BLOCK}"
@@ -75,18 +101,24 @@ def unsupported_reason(
     return None
 
 
-def pointwise(steps: Sequence[tuple[str, Sequence[tuple[int, float]]]]) -> PointwiseSteps:
-    """Steps with all taps at offset 0, as (target, summed coefficient)."""
-    return tuple((target, float(sum(c for _, c in taps))) for target, taps in steps)
+def _compiler_params(interpret: bool, num_warps: int):
+    if interpret or pltriton is None:
+        return None
+    return pltriton.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _lift_pair(e, o, steps: PointwiseSteps, inverse: bool):
-    sign = -1.0 if inverse else 1.0
-    for target, c in reversed(steps) if inverse else steps:
+# --------------------------------------------------------------------------------------------
+# Block kernels (pointwise steps)
+# --------------------------------------------------------------------------------------------
+
+
+def _lift_pair(e, o, steps: Steps, inverse: bool):
+    for target, taps in reversed(steps) if inverse else steps:
+        c = float(sum(ck for _, ck in taps))
         if target == "o":
-            o = o + sign * c * e
+            o = o - c * e if inverse else o + c * e
         else:
-            e = e + sign * c * o
+            e = e - c * o if inverse else e + c * o
     return e, o
 
 
@@ -101,7 +133,7 @@ def _tiles(t: int, c: int, levels: int) -> tuple[int, int, int]:
     return p, m, cb
 
 
-def _call(kernel, ins, out_shapes, block_rows, m, cb, grid, interpret):
+def _call_blocks(kernel, ins, out_shapes, block_rows, m, cb, grid, interpret):
     spec = lambda rows: pl.BlockSpec((None, m, rows, cb), lambda i, j, k: (i, j, 0, k))  # noqa: E731
     return pl.pallas_call(
         kernel,
@@ -110,14 +142,12 @@ def _call(kernel, ins, out_shapes, block_rows, m, cb, grid, interpret):
         in_specs=[spec(r) for r in block_rows[0]],
         out_specs=[spec(r) for r in block_rows[1]],
         interpret=interpret,
-        compiler_params=(
-            None if interpret or pltriton is None
-            else pltriton.CompilerParams(num_warps=4, num_stages=1)
-        ),
+        compiler_params=_compiler_params(interpret, 4),
     )(*ins)
 
 
-def _analyze(x, steps, scale_e, scale_o, levels, interpret):
+def _analyze_blocks(x, spec: Spec, levels, interpret):
+    steps, _, scale_e, scale_o = spec
     *lead, t, c = x.shape
     b = math.prod(lead)
     p, m, cb = _tiles(t, c, levels)
@@ -133,7 +163,7 @@ def _analyze(x, steps, scale_e, scale_o, levels, interpret):
         outs[levels][:, 0, :] = s[0].astype(outs[levels].dtype)
 
     rows = [p >> (lvl + 1) for lvl in range(levels)] + [1]
-    outs = _call(
+    outs = _call_blocks(
         kernel, [x.reshape(b, nb, p, c)],
         [jax.ShapeDtypeStruct((b, nb, r, c), x.dtype) for r in rows],
         ([p], rows), m, cb, (b, nb // m, c // cb), interpret,
@@ -142,7 +172,8 @@ def _analyze(x, steps, scale_e, scale_o, levels, interpret):
     return outs[-1].reshape(*lead, t >> levels, c), details
 
 
-def _synthesize(approx, details, steps, scale_e, scale_o, interpret):
+def _synthesize_blocks(approx, details, spec: Spec, interpret):
+    steps, _, scale_e, scale_o = spec
     levels = len(details)
     *lead, nb, c = approx.shape
     b = math.prod(lead)
@@ -164,62 +195,291 @@ def _synthesize(approx, details, steps, scale_e, scale_o, interpret):
         for i, v in enumerate(s):
             x_ref[:, i, :] = v.astype(x_ref.dtype)
 
-    (x,) = _call(
+    (x,) = _call_blocks(
         kernel, ins, [jax.ShapeDtypeStruct((b, nb, p, c), approx.dtype)], (rows, [p]),
         m, cb, (b, nb // m, c // cb), interpret,
     )
     return x.reshape(*lead, t, c)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3, 4, 5))
-def _analyze_op(x, steps, scale_e, scale_o, levels, interpret):
-    return _analyze(x, steps, scale_e, scale_o, levels, interpret)
+# --------------------------------------------------------------------------------------------
+# Halo kernels (taps across samples, periodization)
+# --------------------------------------------------------------------------------------------
 
 
-def _analyze_fwd(x, steps, scale_e, scale_o, levels, interpret):
-    return _analyze(x, steps, scale_e, scale_o, levels, interpret), None
+class _Rows:
+    """A run's values as rows of the kernel (arrays), combined as XLA's path combines them."""
+
+    def __init__(self, load: Callable[[int, int], jax.Array]):
+        self.load = load
+
+    @staticmethod
+    def lift(target, terms, inverse: bool):
+        delta = None
+        for c, v in terms:  # sum(c * src) in the taps' order, as `lifting._lift_windows`
+            delta = c * v if delta is None else delta + c * v
+        return target - delta if inverse else target + delta
+
+    @staticmethod
+    def scale(v, c: float, inverse: bool):
+        return v / c if inverse else v * c
 
 
-def _analyze_bwd(steps, scale_e, scale_o, levels, interpret, _, ct):
+class _Reach:
+    """The same graph on ints: a value is the latest input sample it depends on."""
+
+    def __init__(self, position: Callable[[int, int], int]):
+        self.load = position
+
+    @staticmethod
+    def lift(target, terms, inverse: bool):
+        return max(target, *(v for _, v in terms))
+
+    @staticmethod
+    def scale(v, c: float, inverse: bool):
+        return v
+
+
+def _memo(fn):
+    cache: dict = {}
+
+    def wrapped(*key):
+        if key not in cache:
+            cache[key] = fn(*key)
+        return cache[key]
+
+    return wrapped
+
+
+def _analysis_graph(spec: Spec, levels: int, ops) -> Callable[[int, int], object]:
+    """`coefficient(l, n)` of one run: level l's detail n (l < levels) or the approx n
+    (l == levels), run-relative indices, built on demand from `ops.load(0, t)` (the signal)."""
+    steps, phase, scale_e, scale_o = spec
+    other = {"e": "o", "o": "e"}
+
+    def signal(lvl: int, t: int):
+        return ops.load(0, t) if lvl == 0 else approx(lvl - 1, t)
+
+    @_memo
+    def approx(lvl: int, n: int):
+        return ops.scale(stream(lvl, "e", len(steps), n), scale_e, False)
+
+    @_memo
+    def stream(lvl: int, s: str, j: int, n: int):  # stream s of level lvl after j steps
+        if j == 0:
+            return signal(lvl, 2 * n - phase + (s == "o"))
+        target, taps = steps[j - 1]
+        if target != s:
+            return stream(lvl, s, j - 1, n)
+        terms = [(c, stream(lvl, other[s], j - 1, n + k)) for k, c in taps]
+        return ops.lift(stream(lvl, s, j - 1, n), terms, False)
+
+    def coefficient(lvl: int, n: int):
+        if lvl == levels:
+            return approx(levels - 1, n)
+        return ops.scale(stream(lvl, "o", len(steps), n), scale_o, False)
+
+    return coefficient
+
+
+def _synthesis_graph(spec: Spec, levels: int, ops) -> Callable[[int], object]:
+    """`sample(t)` of one run's signal, from `ops.load(l, n)` (level l's detail n for
+    l < levels, the approx n for l == levels)."""
+    steps, phase, scale_e, scale_o = spec
+    other = {"e": "o", "o": "e"}
+
+    def signal(lvl: int, t: int):  # s[t] = s'[t + phase], s'[2n] = e[n], s'[2n + 1] = o[n]
+        if lvl == levels:
+            return ops.load(levels, t)
+        u = t + phase
+        return stream(lvl, "e" if u % 2 == 0 else "o", 0, u // 2)
+
+    @_memo
+    def stream(lvl: int, s: str, j: int, n: int):  # stream s of level lvl before step j + 1
+        if j == len(steps):
+            coeff = signal(lvl + 1, n) if s == "e" else ops.load(lvl, n)
+            return ops.scale(coeff, scale_e if s == "e" else scale_o, True)
+        target, taps = steps[j]
+        if target != s:
+            return stream(lvl, s, j + 1, n)
+        terms = [(c, stream(lvl, other[s], j + 1, n + k)) for k, c in taps]
+        return ops.lift(stream(lvl, s, j + 1, n), terms, True)
+
+    return lambda t: signal(0, t)
+
+
+def _level_scale(lvl: int, levels: int) -> int:
+    """Input samples per coefficient of level `lvl` (details; `levels`: the approx)."""
+    return 2 ** min(lvl + 1, levels)
+
+
+def _analysis_order(spec: Spec, levels: int, q: int) -> list[tuple[int, int]]:
+    """A run's outputs (level, index) in the order their last input arrives."""
+    reach = _analysis_graph(spec, levels, _Reach(lambda _, t: t))
+    outs = [(lvl, n) for lvl in range(levels + 1) for n in range(q // _level_scale(lvl, levels))]
+    return sorted(outs, key=lambda o: (reach(*o), o[0]))
+
+
+def _synthesis_order(spec: Spec, levels: int, q: int) -> list[int]:
+    """A run's samples in the order their last coefficient arrives (in signal time)."""
+    reach = _synthesis_graph(spec, levels, _Reach(lambda lvl, n: _level_scale(lvl, levels) * n))
+    return sorted(range(q), key=lambda t: (reach(t), t))
+
+
+def halo_tiles(b: int, t: int, c: int, levels: int, run: int = HALO_RUN,
+               lanes: int = HALO_LANES) -> tuple[int, int, int]:
+    """(run length Q, runs per program m, channels per program cb), all powers of two:
+    Q divides T and is a multiple of 2**levels, m divides the B * T / Q runs."""
+    q = min(t & -t, max(run, 2**levels))
+    cb = min(c, lanes)
+    runs = b * (t // q)
+    m = 1
+    while 2 * m * cb <= lanes and runs % (2 * m) == 0:
+        m *= 2
+    return q, m, cb
+
+
+def _halo_call(kernel, ins, out_shapes, grid, interpret, warps):
+    return pl.pallas_call(
+        kernel, out_shape=out_shapes, grid=grid, interpret=interpret,
+        compiler_params=_compiler_params(interpret, warps),
+    )(*ins)
+
+
+def _run_indexing(t: int, q: int, m: int, cb: int):
+    """Per program: run ids ``g`` (m,), the first channel, and ``rows(T_l, Q_l)``: the row
+    of a level's (B * T_l, C) array where each run's index n = 0 sits, and a wrap function."""
+    per_row = t // q
+    g = pl.program_id(0) * m + lax.broadcasted_iota(jnp.int32, (m,), 0)
+    c0 = pl.program_id(1) * cb
+    batch, run = lax.div(g, per_row), lax.rem(g, per_row)
+
+    def address(length: int, run_len: int, n: int):  # row of index n (mod length) of run g
+        return batch * length + lax.rem(run * run_len + n % length, length)
+
+    return g, pl.ds(c0, cb), address
+
+
+def _halo_analyze(x, spec: Spec, levels, interpret, run=HALO_RUN, lanes=HALO_LANES,
+                  warps=_HALO_WARPS):
+    *lead, t, c = x.shape
+    b = math.prod(lead)
+    q, m, cb = halo_tiles(b, t, c, levels, run, lanes)
+    lens = [t // _level_scale(lvl, levels) for lvl in range(levels + 1)]
+    order = _analysis_order(spec, levels, q)
+
+    def kernel(x_ref, *out_refs):
+        g, chans, address = _run_indexing(t, q, m, cb)
+        coefficient = _analysis_graph(
+            spec, levels, _Rows(lambda _, i: x_ref[address(t, q, i), chans])
+        )
+        for lvl, n in order:
+            q_l = q // _level_scale(lvl, levels)
+            out_refs[lvl][g * q_l + n, chans] = coefficient(lvl, n).astype(x.dtype)
+
+    outs = _halo_call(
+        kernel, [x.reshape(b * t, c)],
+        [jax.ShapeDtypeStruct((b * n, c), x.dtype) for n in lens],
+        (b * t // (q * m), c // cb), interpret, warps,
+    )
+    outs = [o.reshape(*lead, n, c) for o, n in zip(outs, lens)]
+    return outs[-1], tuple(outs[:-1])
+
+
+def _halo_synthesize(approx, details, spec: Spec, interpret, run=HALO_RUN, lanes=HALO_LANES,
+                     warps=_HALO_WARPS):
+    levels = len(details)
+    *lead, n_top, c = approx.shape
+    b = math.prod(lead)
+    t = n_top * 2**levels
+    q, m, cb = halo_tiles(b, t, c, levels, run, lanes)
+    coeffs = list(details) + [approx]
+    lens = [t // _level_scale(lvl, levels) for lvl in range(levels + 1)]
+    order = _synthesis_order(spec, levels, q)
+
+    def kernel(*refs):
+        *c_refs, x_ref = refs
+        g, chans, address = _run_indexing(t, q, m, cb)
+
+        def load(lvl: int, n: int):
+            return c_refs[lvl][address(lens[lvl], q // _level_scale(lvl, levels), n), chans]
+
+        sample = _synthesis_graph(spec, levels, _Rows(load))
+        for i in order:
+            x_ref[g * q + i, chans] = sample(i).astype(x_ref.dtype)
+
+    (x,) = _halo_call(
+        kernel, [a.reshape(b * n, c) for a, n in zip(coeffs, lens)],
+        [jax.ShapeDtypeStruct((b * t, c), approx.dtype)],
+        (b * t // (q * m), c // cb), interpret, warps,
+    )
+    return x.reshape(*lead, t, c)
+
+
+# --------------------------------------------------------------------------------------------
+# Dispatch and gradients
+# --------------------------------------------------------------------------------------------
+
+
+def _analyze(x, spec: Spec, levels: int, interpret: bool):
+    if is_pointwise(spec[0], spec[1]):
+        return _analyze_blocks(x, spec, levels, interpret)
+    return _halo_analyze(x, spec, levels, interpret)
+
+
+def _synthesize(approx, details, spec: Spec, interpret: bool):
+    if is_pointwise(spec[0], spec[1]):
+        return _synthesize_blocks(approx, details, spec, interpret)
+    return _halo_synthesize(approx, details, spec, interpret)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
+def _analyze_op(x, spec, levels, interpret):
+    return _analyze(x, spec, levels, interpret)
+
+
+def _analyze_fwd(x, spec, levels, interpret):
+    return _analyze(x, spec, levels, interpret), None
+
+
+def _analyze_bwd(spec, levels, interpret, _, ct):
     approx, details = ct
-    return (_synthesize(approx, tuple(details), steps, scale_e, scale_o, interpret),)
+    return (_synthesize(approx, tuple(details), spec, interpret),)
 
 
 _analyze_op.defvjp(_analyze_fwd, _analyze_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6))
-def _synthesize_op(approx, details, steps, scale_e, scale_o, levels, interpret):
-    return _synthesize(approx, tuple(details), steps, scale_e, scale_o, interpret)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _synthesize_op(approx, details, spec, levels, interpret):
+    return _synthesize(approx, tuple(details), spec, interpret)
 
 
-def _synthesize_fwd(approx, details, steps, scale_e, scale_o, levels, interpret):
-    return _synthesize(approx, tuple(details), steps, scale_e, scale_o, interpret), None
+def _synthesize_fwd(approx, details, spec, levels, interpret):
+    return _synthesize(approx, tuple(details), spec, interpret), None
 
 
-def _synthesize_bwd(steps, scale_e, scale_o, levels, interpret, _, ct):
-    return _analyze(ct, steps, scale_e, scale_o, levels, interpret)
+def _synthesize_bwd(spec, levels, interpret, _, ct):
+    return _analyze(ct, spec, levels, interpret)
 
 
 _synthesize_op.defvjp(_synthesize_fwd, _synthesize_bwd)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
 def analyze(
-    x: jax.Array, steps: PointwiseSteps, scale_e: float, scale_o: float, levels: int,
-    interpret: bool,
+    x: jax.Array, spec: Spec, levels: int, interpret: bool
 ) -> tuple[jax.Array, tuple[jax.Array, ...]]:
     """`(approx (..., T / 2**L, C), details)` of `x (..., T, C)`, finest details first:
-    `levels` levels of the pointwise lifting `steps` (see `pointwise`), then the scales.
+    `levels` periodization levels of the lifting `spec` ``(steps, phase, scale_e, scale_o)``.
     The caller checks `unsupported_reason` first."""
-    return _analyze_op(x, steps, scale_e, scale_o, levels, interpret)
+    return _analyze_op(x, spec, levels, interpret)
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+@functools.partial(jax.jit, static_argnums=(2, 3))
 def synthesize(
-    approx: jax.Array, details: tuple[jax.Array, ...], steps: PointwiseSteps, scale_e: float,
-    scale_o: float, interpret: bool,
+    approx: jax.Array, details: Sequence[jax.Array], spec: Spec, interpret: bool
 ) -> jax.Array:
     """Inverse of `analyze`: `approx (..., T / 2**L, C)` and `details` -> `x (..., T, C)`."""
     details = tuple(details)
-    return _synthesize_op(approx, details, steps, scale_e, scale_o, len(details), interpret)
+    return _synthesize_op(approx, details, spec, len(details), interpret)
