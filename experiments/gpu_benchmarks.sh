@@ -89,9 +89,9 @@ step orig 30 python -m experiments.bench_pusht_original --processes 1 "$procs" -
 step origdp 90 python -m experiments.bench_pusht_original --policies --dp-samplers ddim-10 ddpm-100 \
   --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --out "$out/origdp"
 # 4. lifting bandwidth at 1 GiB, 20 chained round trips per timed call (a device-side loop, so
-#    host dispatch drops out), with jaxwt as a
-#    baseline where its wheel is carried
-step lift 60 python -m experiments.bench_lifting --no-pywt "${lift[@]}" \
+#    host dispatch drops out), with jaxwt as a baseline where its wheel is carried; the db2
+#    halo kernels compile for about 30 s (the whole part took 72 s on an H200)
+step lift 150 python -m experiments.bench_lifting --no-pywt "${lift[@]}" \
   --channels 64 --repeats 5 --loop 20 --wavelets haar db2 --out "$out/lift"
 # 5. where the wavelet trunks' step time goes (compiles anew, command buffers off: ~100 s for
 #    WaveletNet, ~210 s for DP-Wavelet)
