@@ -30,7 +30,8 @@ def assert_coeffs_close(ours, ref, tol=1e-6):
     assert jax.tree.structure(ours) == jax.tree.structure(ref)
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
         assert a.shape == b.shape and a.dtype == b.dtype
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=tol, atol=tol)
+        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32),
+                                   rtol=tol, atol=tol)
 
 
 @pytest.mark.parametrize("wavelet,mode", PATHS)
@@ -109,11 +110,18 @@ def test_pallas_under_jit_and_vmap_and_in_bf16(wavelet):
     f = jax.jit(jax.vmap(lambda y: lifting.analyze(y, wavelet, levels=2, kernel="pallas").approx))
     ref = lifting.analyze(x, wavelet, levels=2, kernel="xla").approx
     np.testing.assert_allclose(np.asarray(f(x)), np.asarray(ref), rtol=1e-6, atol=1e-6)
+    # 16-bit inputs are lifted in float32 and rounded once: the float32 path, rounded
     xb = x.astype(jnp.bfloat16)
     c = lifting.analyze(xb, wavelet, levels=2, kernel="pallas")
     assert all(leaf.dtype == jnp.bfloat16 for leaf in jax.tree.leaves(c))
+    c32 = lifting.analyze(xb.astype(jnp.float32), wavelet, levels=2, kernel="xla")
+    assert_coeffs_close(c, jax.tree.map(lambda a: a.astype(jnp.bfloat16), c32), tol=2**-8)
     back = lifting.synthesize(c, wavelet, kernel="pallas")
     assert back.dtype == jnp.bfloat16
+    c32 = jax.tree.map(lambda a: a.astype(jnp.float32), c)
+    back32 = lifting.synthesize(c32, wavelet, kernel="xla").astype(jnp.bfloat16)
+    np.testing.assert_allclose(np.asarray(back, np.float32), np.asarray(back32, np.float32),
+                               rtol=2**-8, atol=2**-8)
     np.testing.assert_allclose(np.asarray(back, np.float32), np.asarray(xb, np.float32),
                                atol=0.1)
 
@@ -170,3 +178,23 @@ def test_tiles_are_powers_of_two_that_divide_the_array():
         assert p == 2**levels and (t // p) % m == 0 and c % cb == 0
         assert all(v & (v - 1) == 0 for v in (m, cb))
         assert p * m * cb <= lifting_kernels._TILE
+
+
+@pytest.mark.parametrize("wavelet", ["haar", "db2"])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_kernels_lower_to_triton_for_a_gpu_on_any_machine(wavelet, dtype):
+    """The GPU path (Pallas -> Triton IR) is lowered here without a GPU, with the default
+    tiles, under grad and vmap: one Triton call for each of the analysis, the synthesis and
+    their two VJPs. (Compiling the IR needs a GPU; the GPU run of this file does that.)"""
+    spec = lifting._kernel_spec(lifting.WAVELETS[wavelet])
+
+    def round_trip(y):
+        approx, details = lifting_kernels.analyze(y, spec, 4, False)
+        return lifting_kernels.synthesize(approx, details, spec, False)
+
+    fn = jax.jit(jax.vmap(jax.grad(lambda y: jnp.sum(round_trip(y).astype(jnp.float32) ** 2))))
+    exported = jax.export.export(
+        fn, platforms=["cuda"],
+        disabled_checks=[jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")],
+    )(jax.ShapeDtypeStruct((2, 4, 512, 64), dtype))
+    assert exported.mlir_module().count("xla.gpu.triton") == 4

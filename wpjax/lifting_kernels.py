@@ -23,8 +23,10 @@ registers (synthesis: the reverse). Two kinds:
   an H200 (BENCHMARKS.md): the 1 GiB round trip 2.9x XLA's, 83% of a copy. Needs Pallas'
   Triton backend (its loads gather rows by address).
 
-Both do XLA's operations in XLA's order, so the coefficients agree to float rounding (where a
-compiler contracts a multiply-add differently). Gradients come from orthogonality: the
+Both do XLA's operations in XLA's order, so float32 coefficients agree to float rounding
+(where a compiler contracts a multiply-add differently). 16-bit inputs are lifted in float32
+and rounded once, when stored: the float32 path's coefficients, rounded (XLA's 16-bit path
+rounds after every step, so it differs from them by an ulp here and there). Gradients come from orthogonality: the
 transform is an orthogonal linear map, so the vector-Jacobian product of analysis is
 synthesis of the cotangent and vice versa (a `jax.custom_vjp`; forward-mode `jvp` is not
 defined through the kernels).
@@ -107,6 +109,13 @@ def _compiler_params(interpret: bool, num_warps: int):
     return pltriton.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
+def _load(ref, *index) -> jax.Array:
+    """A row of `ref` in float32: 16-bit inputs are lifted in float32 and rounded once, when
+    stored (as XLA's excess precision does within a fusion; Triton in some jax versions also
+    has no 16-bit division)."""
+    return ref[index].astype(jnp.float32)
+
+
 # --------------------------------------------------------------------------------------------
 # Block kernels (pointwise steps)
 # --------------------------------------------------------------------------------------------
@@ -154,7 +163,7 @@ def _analyze_blocks(x, spec: Spec, levels, interpret):
     nb = t // p
 
     def kernel(x_ref, *outs):
-        s = [x_ref[:, i, :] for i in range(p)]
+        s = [_load(x_ref, slice(None), i, slice(None)) for i in range(p)]
         for lvl in range(levels):
             pairs = [_lift_pair(s[2 * j], s[2 * j + 1], steps, False) for j in range(len(s) // 2)]
             for j, (_, o) in enumerate(pairs):
@@ -185,11 +194,12 @@ def _synthesize_blocks(approx, details, spec: Spec, interpret):
 
     def kernel(*refs):
         *d_refs, a_ref, x_ref = refs
-        s = [a_ref[:, 0, :]]
+        s = [_load(a_ref, slice(None), 0, slice(None))]
         for lvl in reversed(range(levels)):
             nxt = []
             for j, ej in enumerate(s):
-                e, o = _lift_pair(ej / scale_e, d_refs[lvl][:, j, :] / scale_o, steps, True)
+                d = _load(d_refs[lvl], slice(None), j, slice(None))
+                e, o = _lift_pair(ej / scale_e, d / scale_o, steps, True)
                 nxt += [e, o]
             s = nxt
         for i, v in enumerate(s):
@@ -371,7 +381,7 @@ def _halo_analyze(x, spec: Spec, levels, interpret, run=HALO_RUN, lanes=HALO_LAN
     def kernel(x_ref, *out_refs):
         g, chans, address = _run_indexing(t, q, m, cb)
         coefficient = _analysis_graph(
-            spec, levels, _Rows(lambda _, i: x_ref[address(t, q, i), chans])
+            spec, levels, _Rows(lambda _, i: _load(x_ref, address(t, q, i), chans))
         )
         for lvl, n in order:
             q_l = q // _level_scale(lvl, levels)
@@ -402,7 +412,7 @@ def _halo_synthesize(approx, details, spec: Spec, interpret, run=HALO_RUN, lanes
         g, chans, address = _run_indexing(t, q, m, cb)
 
         def load(lvl: int, n: int):
-            return c_refs[lvl][address(lens[lvl], q // _level_scale(lvl, levels), n), chans]
+            return _load(c_refs[lvl], address(lens[lvl], q // _level_scale(lvl, levels), n), chans)
 
         sample = _synthesis_graph(spec, levels, _Rows(load))
         for i in order:
