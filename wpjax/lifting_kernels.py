@@ -26,10 +26,11 @@ registers (synthesis: the reverse). Two kinds:
 Both do XLA's operations in XLA's order, so float32 coefficients agree to float rounding
 (where a compiler contracts a multiply-add differently). 16-bit inputs are lifted in float32
 and rounded once, when stored: the float32 path's coefficients, rounded (XLA's 16-bit path
-rounds after every step, so it differs from them by an ulp here and there). Gradients come from orthogonality: the
-transform is an orthogonal linear map, so the vector-Jacobian product of analysis is
-synthesis of the cotangent and vice versa (a `jax.custom_vjp`; forward-mode `jvp` is not
-defined through the kernels).
+rounds after every step, so it differs from them by an ulp here and there).
+
+Gradients come from orthogonality: the transform is an orthogonal linear map, so the
+vector-Jacobian product of analysis is synthesis of the cotangent and vice versa (a
+`jax.custom_vjp`; forward-mode `jvp` is not defined through the kernels).
 
 On a CPU the kernels run in Pallas' interpreter (slow; for tests). They compile through
 Pallas' Triton backend, which jax 0.11 deprecated; where a jax no longer has it, the block
