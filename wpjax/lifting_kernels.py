@@ -112,7 +112,7 @@ def _compiler_params(interpret: bool, num_warps: int):
 
 def _load(ref, *index) -> jax.Array:
     """A row of `ref` in float32: 16-bit inputs are lifted in float32 and rounded once, when
-    stored (as XLA's excess precision does within a fusion; Triton in some jax versions also
+    stored (more accurate than rounding every step; jax 0.10's Pallas Triton lowering also
     has no 16-bit division)."""
     return ref[index].astype(jnp.float32)
 
@@ -251,17 +251,6 @@ class _Reach:
         return v
 
 
-def _memo(fn):
-    cache: dict = {}
-
-    def wrapped(*key):
-        if key not in cache:
-            cache[key] = fn(*key)
-        return cache[key]
-
-    return wrapped
-
-
 def _analysis_graph(spec: Spec, levels: int, ops) -> Callable[[int, int], object]:
     """`coefficient(l, n)` of one run: level l's detail n (l < levels) or the approx n
     (l == levels), run-relative indices, built on demand from `ops.load(0, t)` (the signal)."""
@@ -271,11 +260,11 @@ def _analysis_graph(spec: Spec, levels: int, ops) -> Callable[[int, int], object
     def signal(lvl: int, t: int):
         return ops.load(0, t) if lvl == 0 else approx(lvl - 1, t)
 
-    @_memo
+    @functools.cache  # one cache per graph: each value is built once
     def approx(lvl: int, n: int):
         return ops.scale(stream(lvl, "e", len(steps), n), scale_e, False)
 
-    @_memo
+    @functools.cache
     def stream(lvl: int, s: str, j: int, n: int):  # stream s of level lvl after j steps
         if j == 0:
             return signal(lvl, 2 * n - phase + (s == "o"))
@@ -305,7 +294,7 @@ def _synthesis_graph(spec: Spec, levels: int, ops) -> Callable[[int], object]:
         u = t + phase
         return stream(lvl, "e" if u % 2 == 0 else "o", 0, u // 2)
 
-    @_memo
+    @functools.cache
     def stream(lvl: int, s: str, j: int, n: int):  # stream s of level lvl before step j + 1
         if j == len(steps):
             coeff = signal(lvl + 1, n) if s == "e" else ops.load(lvl, n)
@@ -358,8 +347,9 @@ def _halo_call(kernel, ins, out_shapes, grid, interpret, warps):
 
 
 def _run_indexing(t: int, q: int, m: int, cb: int):
-    """Per program: run ids ``g`` (m,), the first channel, and ``rows(T_l, Q_l)``: the row
-    of a level's (B * T_l, C) array where each run's index n = 0 sits, and a wrap function."""
+    """Per program: its run ids ``g`` (m,), its channel slice, and ``address(length,
+    run_len, n)``: the row of each run's index n (modulo the period `length`) in a level's
+    (B * length, C) array, whose runs hold `run_len` coefficients each."""
     per_row = t // q
     g = pl.program_id(0) * m + lax.broadcasted_iota(jnp.int32, (m,), 0)
     c0 = pl.program_id(1) * cb
