@@ -95,8 +95,6 @@ def test_pallas_gradients_match_finite_differences_and_xla(wavelet):
     vg = jax.vmap(jax.grad(loss), (0, None))
     np.testing.assert_allclose(np.asarray(vg(x[:, None], "pallas")),
                                np.asarray(vg(x[:, None], "xla")), atol=1e-5)
-    with pytest.raises(TypeError, match="forward-mode"):  # documented: use kernel="xla" for jvp
-        jax.jvp(lambda y: loss(y, "pallas"), (x,), (x,))
     eps = 1e-2
     for idx in [(0, 0, 0), (1, 17, 3), (0, 31, 2)]:
         e = jnp.zeros_like(x).at[idx].set(eps)
@@ -126,8 +124,44 @@ def test_pallas_under_jit_and_vmap_and_in_bf16(wavelet):
                                atol=0.1)
 
 
+@pytest.mark.parametrize("wavelet", ["haar", "db2"])
+def test_forward_mode_and_compositions_match_xla(wavelet):
+    """The kernels are linear primitives: jvp, jacfwd, vmap over any axis, and
+    forward-over-reverse (a Hessian-vector product) all compose, and equal XLA's."""
+    x, t = signal(2, 32, 4), signal(2, 32, 4)
+
+    def loss(x, kernel):
+        c = lifting.analyze(x, wavelet, levels=2, kernel=kernel)
+        y = lifting.synthesize(c._replace(approx=jnp.sin(c.approx)), wavelet, kernel=kernel)
+        return jnp.sum(jnp.tanh(c.details[1])) + jnp.sum(y**3)
+
+    def close(a, b, tol=1e-4):
+        for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=tol, atol=tol)
+
+    analysis = lambda kernel: lambda y: lifting.analyze(y, wavelet, levels=2, kernel=kernel)  # noqa: E731
+    close(jax.jvp(analysis("pallas"), (x,), (t,)), jax.jvp(analysis("xla"), (x,), (t,)))
+    close(jax.jvp(lambda y: loss(y, "pallas"), (x,), (t,)),
+          jax.jvp(lambda y: loss(y, "xla"), (x,), (t,)))
+    close(jax.jacfwd(lambda y: loss(y, "pallas"))(x), jax.grad(lambda y: loss(y, "xla"))(x))
+    hvp = lambda kernel: jax.jvp(jax.grad(lambda y: loss(y, kernel)), (x,), (t,))[1]  # noqa: E731
+    close(hvp("pallas"), hvp("xla"))
+    # vmap over the channel axis (the batch moves to the front) and over a tangent only
+    vx = jax.vmap(analysis("pallas"), in_axes=2, out_axes=2)(x[..., None])
+    close(vx, jax.tree.map(lambda a: a[..., None], analysis("xla")(x)))
+    vj = jax.vmap(lambda tt: jax.jvp(analysis("pallas"), (x,), (tt,))[1])(jnp.stack([t, x]))
+    close(vj, jax.vmap(lambda tt: jax.jvp(analysis("xla"), (x,), (tt,))[1])(jnp.stack([t, x])))
+    # synthesis batched over the details but not the approx (broadcast inside the rule)
+    c = lifting.analyze(x, wavelet, levels=2, kernel="xla")
+    synth = lambda kernel: lambda d: lifting.synthesize(  # noqa: E731
+        c._replace(details=d), wavelet, kernel=kernel)
+    ds = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), c.details)
+    close(jax.vmap(synth("pallas"))(ds), jax.vmap(synth("xla"))(ds))
+
+
 def _has_pallas_call(fn, *args) -> bool:
-    return "pallas_call" in str(jax.make_jaxpr(fn)(*args))
+    jaxpr = str(jax.make_jaxpr(fn)(*args))
+    return "wpjax_lifting_analyze" in jaxpr or "pallas_call" in jaxpr
 
 
 def test_auto_uses_the_kernels_only_on_a_gpu_and_only_where_they_apply():

@@ -28,9 +28,10 @@ Both do XLA's operations in XLA's order, so float32 coefficients agree to float 
 and rounded once, when stored: the float32 path's coefficients, rounded (XLA's 16-bit path
 rounds after every step, so it differs from them by an ulp here and there).
 
-Gradients come from orthogonality: the transform is an orthogonal linear map, so the
-vector-Jacobian product of analysis is synthesis of the cotangent and vice versa (a
-`jax.custom_vjp`; forward-mode `jvp` is not defined through the kernels).
+Each transform is a linear JAX primitive (`analyze_p`, `synthesize_p`), so `jit`, `vmap`,
+`jvp`, `grad` and their compositions all pass through the kernels. The transform is an
+orthogonal linear map: its JVP applies it to the tangent, and its transpose (the VJP) is the
+inverse transform, so analysis and synthesis are each other's gradient kernels.
 
 On a CPU the kernels run in Pallas' interpreter (slow; for tests). They compile through
 Pallas' Triton backend, which jax 0.11 deprecated; where a jax no longer has it, the block
@@ -48,6 +49,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 
 try:  # Pallas' Triton backend (deprecated since jax 0.11); else its default, Mosaic GPU
     from jax.experimental.pallas import triton as pltriton
@@ -418,53 +421,73 @@ def _halo_synthesize(approx, details, spec: Spec, interpret, run=HALO_RUN, lanes
 
 
 # --------------------------------------------------------------------------------------------
-# Dispatch and gradients
+# Primitives: jit, vmap, jvp, grad and their compositions
 # --------------------------------------------------------------------------------------------
+# Each transform is a linear JAX primitive lowered to its Pallas kernel. The transform is an
+# orthogonal linear map, so its JVP applies it to the tangent and its transpose is the inverse
+# transform (analysis <-> synthesis); under vmap the kernels take the batch as one more
+# leading dimension.
 
 
-def _analyze(x, spec: Spec, levels: int, interpret: bool):
-    if is_pointwise(spec[0], spec[1]):
-        return _analyze_blocks(x, spec, levels, interpret)
-    return _halo_analyze(x, spec, levels, interpret)
+analyze_p = Primitive("wpjax_lifting_analyze")
+analyze_p.multiple_results = True
+synthesize_p = Primitive("wpjax_lifting_synthesize")
 
 
-def _synthesize(approx, details, spec: Spec, interpret: bool):
-    if is_pointwise(spec[0], spec[1]):
-        return _synthesize_blocks(approx, details, spec, interpret)
-    return _halo_synthesize(approx, details, spec, interpret)
+def _analyze_impl(x, *, spec, levels, interpret):
+    fn = _analyze_blocks if is_pointwise(spec[0], spec[1]) else _halo_analyze
+    approx, details = fn(x, spec, levels, interpret)
+    return [approx, *details]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
-def _analyze_op(x, spec, levels, interpret):
-    return _analyze(x, spec, levels, interpret)
+def _analyze_abstract(x, *, spec, levels, interpret):
+    *lead, t, c = x.shape
+    lengths = [t >> levels] + [t >> (lvl + 1) for lvl in range(levels)]
+    return [x.update(shape=(*lead, n, c)) for n in lengths]
 
 
-def _analyze_fwd(x, spec, levels, interpret):
-    return _analyze(x, spec, levels, interpret), None
+def _analyze_batch(args, dims, *, spec, levels, interpret):
+    x = batching.bdim_at_front(args[0], dims[0], args[0].shape[dims[0]])
+    return analyze_p.bind(x, spec=spec, levels=levels, interpret=interpret), [0] * (levels + 1)
 
 
-def _analyze_bwd(spec, levels, interpret, _, ct):
-    approx, details = ct
-    return (_synthesize(approx, tuple(details), spec, interpret),)
+def _analyze_transpose(cts, x, *, spec, levels, interpret):
+    cts = [ad.instantiate_zeros(ct) for ct in cts]
+    return [synthesize_p.bind(*cts, spec=spec, interpret=interpret)]
 
 
-_analyze_op.defvjp(_analyze_fwd, _analyze_bwd)
+def _synthesize_impl(approx, *details, spec, interpret):
+    fn = _synthesize_blocks if is_pointwise(spec[0], spec[1]) else _halo_synthesize
+    return fn(approx, tuple(details), spec, interpret)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _synthesize_op(approx, details, spec, levels, interpret):
-    return _synthesize(approx, tuple(details), spec, interpret)
+def _synthesize_abstract(approx, *details, spec, interpret):
+    *lead, n, c = approx.shape
+    return approx.update(shape=(*lead, n << len(details), c))
 
 
-def _synthesize_fwd(approx, details, spec, levels, interpret):
-    return _synthesize(approx, tuple(details), spec, interpret), None
+def _synthesize_batch(args, dims, *, spec, interpret):
+    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    args = [batching.bdim_at_front(a, d, size) for a, d in zip(args, dims)]
+    return synthesize_p.bind(*args, spec=spec, interpret=interpret), 0
 
 
-def _synthesize_bwd(spec, levels, interpret, _, ct):
-    return _analyze(ct, spec, levels, interpret)
+def _synthesize_transpose(ct, *args, spec, interpret):
+    return analyze_p.bind(
+        ad.instantiate_zeros(ct), spec=spec, levels=len(args) - 1, interpret=interpret
+    )
 
 
-_synthesize_op.defvjp(_synthesize_fwd, _synthesize_bwd)
+for _p, _impl, _abstract, _batch, _transpose, _multiple in [
+    (analyze_p, _analyze_impl, _analyze_abstract, _analyze_batch, _analyze_transpose, True),
+    (synthesize_p, _synthesize_impl, _synthesize_abstract, _synthesize_batch,
+     _synthesize_transpose, False),
+]:
+    _p.def_impl(_impl)
+    _p.def_abstract_eval(_abstract)
+    mlir.register_lowering(_p, mlir.lower_fun(_impl, multiple_results=_multiple))
+    batching.primitive_batchers[_p] = _batch
+    ad.deflinear2(_p, _transpose)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
@@ -474,7 +497,8 @@ def analyze(
     """`(approx (..., T / 2**L, C), details)` of `x (..., T, C)`, finest details first:
     `levels` periodization levels of the lifting `spec` ``(steps, phase, scale_e, scale_o)``.
     The caller checks `unsupported_reason` first."""
-    return _analyze_op(x, spec, levels, interpret)
+    approx, *details = analyze_p.bind(x, spec=spec, levels=levels, interpret=interpret)
+    return approx, tuple(details)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
@@ -482,5 +506,4 @@ def synthesize(
     approx: jax.Array, details: Sequence[jax.Array], spec: Spec, interpret: bool
 ) -> jax.Array:
     """Inverse of `analyze`: `approx (..., T / 2**L, C)` and `details` -> `x (..., T, C)`."""
-    details = tuple(details)
-    return _synthesize_op(approx, details, spec, len(details), interpret)
+    return synthesize_p.bind(approx, *details, spec=spec, interpret=interpret)
