@@ -187,7 +187,7 @@ def test_auto_uses_the_kernels_only_on_a_gpu_and_only_where_they_apply():
         ("haar", (2, 32, 3), 2, {}, "power of two"),
         ("haar", (2, 34, 4), 2, {"mode": "causal"}, "not divisible"),
         ("haar", (2, 1024, 4), 9, {}, "block limit"),
-        ("db2", (2, 1024, 4), 9, {}, "block limit"),
+        ("db2", (2, 1024, 4), 6, {}, "at most 5"),
     ],
 )
 def test_pallas_refuses_what_it_cannot_run(wavelet, shape, levels, kwargs, match):

@@ -65,7 +65,7 @@ Spec = tuple[Steps, int, float, float]
 
 # Most samples per block (2**levels) the kernels take. A block kernel's tile stays within _TILE
 # elements whatever the block length (fewer blocks per program for longer blocks); timed at
-# 16 (4 levels). Halo kernels: the halo grows as 2**levels (db2 at 8 levels reads 4x a run).
+# 16 (4 levels).
 MAX_BLOCK = 256
 _TILE = 16384  # elements per program (blocks x block length x channels); timed at 16 x 16 x 64
 _DTYPES = (jnp.float32, jnp.bfloat16, jnp.float16)
@@ -76,6 +76,10 @@ _DTYPES = (jnp.float32, jnp.bfloat16, jnp.float16)
 HALO_RUN = 64
 HALO_LANES = 256
 _HALO_WARPS = 4
+# The halo (and the unrolled program) grows as 2**levels: db2 at 4 levels compiled in 8-10 s,
+# and a program of 1.6x its size (4 levels, runs of 128) in 27 s, so deeper transforms, which
+# would take minutes, stay on the XLA path.
+HALO_MAX_LEVELS = 5
 
 
 def is_pointwise(steps: Steps, phase: int) -> bool:
@@ -93,6 +97,9 @@ def unsupported_reason(
         return "the wavelet is not orthogonal (the kernels' gradient needs it)"
     if not pointwise and mode != "periodization":
         return f"mode {mode!r}: the halo kernels (taps across samples) run periodization only"
+    if not pointwise and levels > HALO_MAX_LEVELS:
+        return (f"levels = {levels}: the halo kernels take at most {HALO_MAX_LEVELS} (deeper "
+                "ones would take minutes to compile)")
     if not pointwise and pltriton is None and jax.default_backend() == "gpu":
         return "the halo kernels need Pallas' Triton backend, which this jax lacks"
     t, c = shape[-2], shape[-1]
