@@ -17,8 +17,10 @@ def signal(*shape, dtype=np.float32):
 
 
 # (shape, levels): leading dims, one and several channel tiles (C = 128 is two tiles of 64),
-# an odd number of blocks (48 / 16 = 3, so one block per program), one level up to five
-CASES = [((2, 64, 8), 3), ((3, 2, 48, 4), 4), ((1, 32, 128), 2), ((64, 1), 1), ((2, 64, 2), 5)]
+# an odd number of blocks (48 / 16 = 3, so one block per program), one level up to five, and
+# db2 runs whose length is not a power of two (48 and 40 samples)
+CASES = [((2, 64, 8), 3), ((3, 2, 48, 4), 4), ((1, 32, 128), 2), ((64, 1), 1), ((2, 64, 2), 5),
+         ((2, 40, 4), 3)]
 
 
 # (wavelet, mode): Haar's block kernels run both modes (they coincide where T divides by
@@ -63,6 +65,10 @@ def test_halo_kernels_with_several_runs_per_signal(run, lanes):
     x = signal(3, 128, 4)
     q, m, cb = lifting_kernels.halo_tiles(3, 128, 4, 3, run, lanes)
     assert (q, m * cb) == (run, lanes) and 128 % q == 0 and (3 * 128 // q) % m == 0
+    # runs need not be powers of two: the longest multiple of 2**levels up to `run` dividing T
+    assert lifting_kernels.halo_tiles(1, 48, 4, 2, 64, 4)[0] == 48
+    assert lifting_kernels.halo_tiles(1, 1000, 4, 3, 64, 4)[0] == 40
+    assert lifting_kernels.halo_tiles(1, 16, 4, 4, 64, 4)[0] == 16
     ours = lifting_kernels._halo_analyze(x, DB2, 3, True, run=run, lanes=lanes)
     ref = lifting.analyze(x, "db2", levels=3, kernel="xla")
     assert_coeffs_close(lifting.Coeffs(*ours), ref)
@@ -172,7 +178,10 @@ def test_auto_uses_the_kernels_only_on_a_gpu_and_only_where_they_apply():
     assert _has_pallas_call(run("pallas"), x)
     assert not _has_pallas_call(run("xla"), x)
     assert _has_pallas_call(run("auto"), x) == (jax.default_backend() == "gpu")
-    assert _has_pallas_call(run("auto", "db2"), x) == (jax.default_backend() == "gpu")
+    assert not _has_pallas_call(run("auto", "db2"), x)  # small: db2's compile not worth it
+    big = jax.ShapeDtypeStruct((64, 1024, 64), jnp.float32)  # 2**22 elements
+    assert _has_pallas_call(run("auto", "db2"), big) == (jax.default_backend() == "gpu")
+    assert _has_pallas_call(run("pallas", "db2"), x)
     causal_db2 = lambda y: lifting.analyze(y, "db2", levels=2, mode="causal")  # noqa: E731
     assert not _has_pallas_call(causal_db2, x)  # the halo kernels run periodization only
     assert not _has_pallas_call(run("auto", "cdf97"), x)  # not orthogonal

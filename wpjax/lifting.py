@@ -28,7 +28,8 @@ Everything works under `jit`, `vmap` and `grad` and keeps the input dtype.
 
 On a GPU, classical Haar (either mode) and db2 (periodization) run as one-pass Pallas kernels
 (`wpjax.lifting_kernels`) where the length is divisible by ``2**levels`` (at most 256; db2 at
-most 5 levels) and the channels are a power of two: the same coefficients (to float
+most 5 levels, and from 2**22 elements up under ``"auto"``, since its kernels take seconds to
+compile) and the channels are a power of two: the same coefficients (to float
 rounding), at 83-98% of a copy's speed instead of one pass per level. ``kernel="xla"``
 forces the fused-XLA path, ``kernel="pallas"`` the kernels (on a CPU through Pallas'
 interpreter).
@@ -410,6 +411,9 @@ def _use_pallas(
     )
     if kernel == "pallas" and why is not None:
         raise ValueError(f"kernel='pallas' cannot run {scheme.name!r} here: {why}; use 'xla'")
+    if kernel == "auto" and not lifting_kernels.is_pointwise(scheme.steps, scheme.phase):
+        if math.prod(shape) < lifting_kernels.HALO_AUTO_MIN_SIZE:  # not worth the compile
+            return False
     return why is None and (kernel == "pallas" or jax.default_backend() == "gpu")
 
 

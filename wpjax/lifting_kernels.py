@@ -80,6 +80,10 @@ _HALO_WARPS = 4
 # and a program of 1.6x its size (4 levels, runs of 128) in 27 s, so deeper transforms, which
 # would take minutes, stay on the XLA path.
 HALO_MAX_LEVELS = 5
+# kernel="auto" takes the halo kernels from this many elements (16 MiB of float32) up: below
+# it the XLA path runs in microseconds and compiles in about a second, against the kernels'
+# 8-25 s compile. kernel="pallas" takes them at any size.
+HALO_AUTO_MIN_SIZE = 2**22
 
 
 def is_pointwise(steps: Steps, phase: int) -> bool:
@@ -338,9 +342,12 @@ def _synthesis_order(spec: Spec, levels: int, q: int) -> list[int]:
 
 def halo_tiles(b: int, t: int, c: int, levels: int, run: int = HALO_RUN,
                lanes: int = HALO_LANES) -> tuple[int, int, int]:
-    """(run length Q, runs per program m, channels per program cb), all powers of two:
-    Q divides T and is a multiple of 2**levels, m divides the B * T / Q runs."""
-    q = min(t & -t, max(run, 2**levels))
+    """(run length Q, runs per program m, channels per program cb): Q is the longest multiple
+    of 2**levels up to `run` that divides T (not necessarily a power of two: runs are rows of
+    the program, not a tile dimension); m and cb are powers of two, m divides the B * T / Q
+    runs."""
+    p = 2**levels
+    q = max(k for k in range(p, min(t, max(run, p)) + 1, p) if t % k == 0)
     cb = min(c, lanes)
     runs = b * (t // q)
     m = 1
