@@ -29,11 +29,10 @@ Everything works under `jit`, `vmap` and `grad` and keeps the input dtype.
 On a GPU, classical Haar (either mode) and db2 (periodization) run as one-pass Pallas kernels
 (`wpjax.lifting_kernels`) where the length is divisible by ``2**levels`` (at most 256; db2 at
 most 5 levels, and from 2**22 elements up under ``"auto"``, since its kernels take seconds to
-compile) and the channels are a power of two: the same coefficients (to float
-rounding), at 83-98% of a copy's speed instead of one pass per level. ``kernel="xla"``
-forces the fused-XLA path, ``kernel="pallas"`` the kernels (on a CPU through Pallas'
-interpreter).
-``"auto"`` follows `jax.default_backend()`: for arrays placed on another platform than the
+compile) and the channels are a power of two: the same coefficients (to float rounding), at
+83-98% of a copy's speed instead of one pass per level, under every transform (jvp
+included). ``kernel="xla"`` forces the fused-XLA path, ``kernel="pallas"`` the kernels (on a
+CPU through Pallas' interpreter). ``"auto"`` follows `jax.default_backend()`: for arrays placed on another platform than the
 default one, pass ``kernel="xla"``.
 """
 
