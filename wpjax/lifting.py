@@ -32,8 +32,8 @@ most 5 levels, and from 2**22 elements up under ``"auto"``, since its kernels ta
 compile) and the channels are a power of two: the same coefficients (to float rounding), at
 83-98% of a copy's speed instead of one pass per level, under every transform (jvp
 included). ``kernel="xla"`` forces the fused-XLA path, ``kernel="pallas"`` the kernels (on a
-CPU through Pallas' interpreter). ``"auto"`` follows `jax.default_backend()`: for arrays placed on another platform than the
-default one, pass ``kernel="xla"``.
+CPU through Pallas' interpreter). ``"auto"`` follows `jax.default_backend()`: for arrays
+placed on another platform than the default one, pass ``kernel="xla"``.
 """
 
 from __future__ import annotations
