@@ -82,7 +82,7 @@ _HALO_WARPS = 4
 HALO_MAX_LEVELS = 5
 # kernel="auto" takes the halo kernels from this many elements (16 MiB of float32) up: below
 # it the XLA path runs in microseconds and compiles in about a second, against the kernels'
-# 8-25 s compile. kernel="pallas" takes them at any size.
+# 8-10 s (4 levels; more for 5). kernel="pallas" takes them at any size.
 HALO_AUTO_MIN_SIZE = 2**22
 
 
