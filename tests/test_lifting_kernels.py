@@ -166,8 +166,8 @@ def test_forward_mode_and_compositions_match_xla(wavelet):
 
 
 def _has_pallas_call(fn, *args) -> bool:
-    jaxpr = str(jax.make_jaxpr(fn)(*args))
-    return "wpjax_lifting_analyze" in jaxpr or "pallas_call" in jaxpr
+    """Whether `fn` runs the kernels: their primitive (which lowers to the pallas_call)."""
+    return lifting_kernels.analyze_p.name in str(jax.make_jaxpr(fn)(*args))
 
 
 def test_auto_uses_the_kernels_only_on_a_gpu_and_only_where_they_apply():
