@@ -14,6 +14,8 @@ its normaliser). Times are the best of `--repeats` runs of
 the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md). `--precision BF16_BF16_F32` runs
 the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`); `--dtype
 bfloat16` runs the whole network in bf16 at sampling time (`DiffusionConfig.inference_dtype`).
+DP-T runs its network on the 9 tokens its executed actions depend on (of 16;
+`DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP.
 """
 
 from __future__ import annotations
@@ -46,13 +48,15 @@ DP_TRUNKS = {
 
 def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
               precision: str | None = None, trunk: str = "dp-t",
-              dtype: str | None = None, gelu: str | None = None) -> tuple[Policy, dict]:
+              dtype: str | None = None, gelu: str | None = None,
+              truncate: bool | None = None) -> tuple[Policy, dict]:
     """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
     sampling with `sampler`-`steps`.
 
-    `precision`, `dtype`, `gelu`: the network's matmul algorithm, compute dtype and GELU form
-    at sampling time (`DiffusionConfig.inference_precision`, `inference_dtype`,
-    `inference_gelu`; None: JAX's default, float32, the trained GELU).
+    `precision`, `dtype`, `gelu`, `truncate`: the network's matmul algorithm, compute dtype,
+    GELU form and sampled tokens at sampling time (`DiffusionConfig.inference_precision`,
+    `inference_dtype`, `inference_gelu`, `inference_truncate`; None: JAX's default, float32,
+    the trained GELU, the executed tokens of a causal DP-T).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -64,7 +68,7 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     base = quick_cfg() if quick else paper_cfg()
     cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
                               inference_precision=precision, inference_dtype=dtype,
-                              inference_gelu=gelu)
+                              inference_gelu=gelu, inference_truncate=truncate)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
@@ -86,7 +90,8 @@ def run(args: argparse.Namespace) -> dict:
     params = None
     for sampler, steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, steps, params, args.precision,
-                                   args.trunk, args.dtype, args.gelu)
+                                   args.trunk, args.dtype, args.gelu,
+                                   truncate=False if args.full_horizon else None)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
@@ -108,14 +113,15 @@ def run(args: argparse.Namespace) -> dict:
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, "precision": args.precision, "dtype": args.dtype,
-            "gelu": args.gelu,
+            "gelu": args.gelu, "full_horizon": args.full_horizon,
             "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
     contacts = result.get("max_contacts") or "all"
-    numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"))
+    numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"),
+                              result.get("full_horizon", False))
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), "
              f"contact rows {contacts}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"

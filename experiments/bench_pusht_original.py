@@ -251,10 +251,12 @@ def run(args: argparse.Namespace) -> dict:
         from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision,
-                                   args.trunk, args.dtype, args.gelu)
+                                   args.trunk, args.dtype, args.gelu,
+                                   truncate=False if args.full_horizon else None)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
-        extras = [x for x in (args.precision, args.dtype, args.gelu and f"{args.gelu} GELU") if x]
+        extras = [x for x in (args.precision, args.dtype, args.gelu and f"{args.gelu} GELU",
+                              args.full_horizon and "all horizon tokens") if x]
         if extras:
             label += f" ({', '.join(extras)})"
         for n in args.dp_envs:

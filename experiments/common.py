@@ -102,8 +102,9 @@ def sampler_arg(s: str) -> tuple[str, int]:
 
 
 def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
-    """Add `{prefix}precision`, `{prefix}dtype` and `{prefix}gelu` (dests `precision`, `dtype`,
-    `gelu`): a DP network's matmul algorithm, compute dtype and GELU form at sampling time."""
+    """Add `{prefix}precision`, `{prefix}dtype`, `{prefix}gelu` and `{prefix}full-horizon`
+    (dests `precision`, `dtype`, `gelu`, `full_horizon`): a DP network's matmul algorithm,
+    compute dtype, GELU form and sampled tokens at sampling time."""
     p.add_argument(f"{prefix}precision", default=None, dest="precision", metavar="PRESET",
                    help="matmul algorithm of the policy network at sampling time, a "
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
@@ -119,12 +120,19 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "approximation XLA fuses into the matmul on a GPU "
                         "(DiffusionConfig.inference_gelu; default: the trained erf form); "
                         "changes the policy's numerics")
+    p.add_argument(f"{prefix}full-horizon", action="store_true", dest="full_horizon",
+                   help="denoise all horizon tokens, as DP (DiffusionConfig.inference_truncate"
+                        "=False); by default a causal DP-T runs its network on the first "
+                        "n_obs_steps - 1 + n_action_steps tokens only, which the executed "
+                        "actions depend on (same actions up to float rounding)")
 
 
-def numerics_label(precision: str | None, dtype: str | None, gelu: str | None = None) -> str:
+def numerics_label(precision: str | None, dtype: str | None, gelu: str | None = None,
+                   full_horizon: bool = False) -> str:
     """'matmuls default, float32'-style words for a DP network's sampling numerics."""
     label = f"matmuls {precision or 'default'}, {dtype or 'float32'}"
-    return label + (f", {gelu} GELU" if gelu else "")
+    label += f", {gelu} GELU" if gelu else ""
+    return label + (", all horizon tokens" if full_horizon else "")
 
 
 def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:

@@ -100,7 +100,8 @@ def run(args: argparse.Namespace) -> dict:
     rows, params = [], None
     for sampler, n_steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, n_steps, params, args.precision,
-                                   args.trunk, args.dtype, args.gelu)
+                                   args.trunk, args.dtype, args.gelu,
+                                   truncate=False if args.full_horizon else None)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
@@ -116,13 +117,15 @@ def run(args: argparse.Namespace) -> dict:
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": dp_label(args.trunk, args.quick, params),
             "precision": args.precision, "dtype": args.dtype, "gelu": args.gelu,
+            "full_horizon": args.full_horizon,
             "command_buffers": bool(args.command_buffers), "rows": rows}
 
 
 def to_markdown(result: dict, top: int = 14) -> str:
     """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
     and primitive tables."""
-    numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"))
+    numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"),
+                              result.get("full_horizon", False))
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics})", ""]
     for r in result["rows"]:
         lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,

@@ -20,8 +20,8 @@ registers (synthesis: the reverse). Two kinds:
   which its outputs' inputs arrive, so only a few rows per level are live at once. The graph
   is unrolled, so compile time grows with the run: on an H200 host a 4-level db2 analysis
   compiled in 8-10 s at 64 samples and 27 s at 128, which is why runs stay at 64. Measured on
-  an H200 (BENCHMARKS.md): the 1 GiB round trip 2.9x XLA's, 83% of a copy. Needs Pallas'
-  Triton backend (its loads gather rows by address).
+  an H200 (BENCHMARKS.md): the 1 GiB round trip 2.9x XLA's, 83% of a copy (2.55x and 85%
+  on an H100). Needs Pallas' Triton backend (its loads gather rows by address).
 
 Both do XLA's operations in XLA's order, so float32 coefficients agree to float rounding
 (where a compiler contracts a multiply-add differently). 16-bit inputs are lifted in float32

@@ -7,7 +7,9 @@ MSE), + alpha * L_approx + beta * L_detail for the DP-Wavelet trunk.
 
 Inference: DDPM (fixed_small variance, clip_sample) or DDIM (eta configurable) over
 `num_inference_steps`, as diffusers' schedulers with `squaredcos_cap_v2` betas, inside
-`lax.scan`; executes predicted indices n_obs_steps-1 .. n_obs_steps-1+n_action_steps-1.
+`lax.scan`; executes predicted indices n_obs_steps-1 .. n_obs_steps-1+n_action_steps-1. With
+a causal DP-T trunk no token depends on a later one, so the network runs on the first
+n_obs_steps-1+n_action_steps tokens only (`inference_truncate`; exact up to float rounding).
 `inference_precision` (e.g. "BF16_BF16_F32") sets the matmul algorithm of the network's
 calls at sampling time only; `inference_dtype="bfloat16"` runs those calls wholly in bf16
 (parameters cast once per policy call, activations bf16, LayerNorm statistics in f32) while
@@ -47,6 +49,8 @@ __all__ = [
     "squaredcos_cap_v2",
     "q_sample",
     "sample",
+    "sampled_tokens",
+    "truncation_is_exact",
     "ddpm_step",
     "ddim_step",
     "make_policy",
@@ -94,6 +98,14 @@ class DiffusionConfig:
     # 16,384 envs on an H100; actions in [-1, 1] moved by at most 0.075 on untrained weights:
     # BENCHMARKS.md, GPU session 6).
     inference_gelu: str | None = None
+    # denoise only the first n_obs_steps - 1 + n_action_steps tokens at sampling time: with a
+    # causal DP-T trunk (causal self-attention, DP's memory mask, per-token stem, LayerNorms
+    # and head) no token depends on a later one, so the executed actions are the same (up to
+    # float rounding) while the network runs on 9 of Push-T's 16 tokens. None: on wherever
+    # that holds (a TDiffConfig trunk with causal_attn); True: required (else a ValueError);
+    # False: all `horizon` tokens, as DP. The initial noise keeps its full shape, so the same
+    # key draws the same numbers either way.
+    inference_truncate: bool | None = None
 
     def __post_init__(self) -> None:
         if self.inference_gelu is not None:
@@ -103,6 +115,11 @@ class DiffusionConfig:
                     f"inference_gelu needs a trunk config with a `gelu` field (TDiffConfig), "
                     f"got {type(self.trunk).__name__}"
                 )
+        if self.inference_truncate and not truncation_is_exact(self.trunk):
+            raise ValueError(
+                "inference_truncate=True needs a causal DP-T trunk (TDiffConfig with "
+                f"causal_attn=True), got {self.trunk!r}"
+            )
         if self.inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(
                 f"inference_dtype must be one of {INFERENCE_DTYPES}, got {self.inference_dtype!r}"
@@ -134,6 +151,20 @@ class DiffusionConfig:
             raise TypeError(
                 f"trunk must be TDiffConfig or DPWaveletConfig, got {type(self.trunk).__name__}"
             )
+
+
+def truncation_is_exact(trunk: Any) -> bool:
+    """Whether `trunk`'s outputs at a token depend on no later token (causal DP-T), so that
+    sampling may drop the tokens after the last executed action."""
+    return isinstance(trunk, TDiffConfig) and trunk.causal_attn
+
+
+def sampled_tokens(config: DiffusionConfig) -> int:
+    """How many of the `horizon` tokens `act` runs the network on (`inference_truncate`)."""
+    truncate = config.inference_truncate
+    if truncate is None:
+        truncate = truncation_is_exact(config.trunk)
+    return config.n_obs_steps - 1 + config.n_action_steps if truncate else config.horizon
 
 
 def pusht() -> DiffusionConfig:
@@ -282,6 +313,7 @@ def make_policy(config: DiffusionConfig) -> Policy:
     if not isinstance(config, DiffusionConfig):
         raise TypeError(f"config must be a DiffusionConfig, got {type(config).__name__}")
     h, to, na = config.horizon, config.n_obs_steps, config.n_action_steps
+    keep = sampled_tokens(config)
     sched = make_schedule(config.num_train_timesteps)
     clip = config.clip_sample_range if config.clip_sample else None
 
@@ -342,9 +374,11 @@ def make_policy(config: DiffusionConfig) -> Policy:
 
         def eps_fn(x, t):
             with precision():
-                eps = trunk.apply(net, x.astype(cond.dtype), jnp.full((1,), t), cond,
+                eps = trunk.apply(net, x[:, :keep].astype(cond.dtype), jnp.full((1,), t), cond,
                                   deterministic=True)[0]
-            return eps.astype(x.dtype)
+            # tokens after `keep` are never executed and influence no earlier one: their
+            # epsilon is left at 0 (their values are discarded)
+            return jnp.pad(eps.astype(x.dtype), ((0, 0), (0, h - keep), (0, 0)))
 
         x = sample(eps_fn, (1, h, a_dim), sched, key=key,
                    num_inference_steps=config.num_inference_steps, sampler=config.sampler,
