@@ -116,9 +116,12 @@ class DiffusionConfig:
                     f"got {type(self.trunk).__name__}"
                 )
         if self.inference_truncate and not truncation_is_exact(self.trunk):
+            got = type(self.trunk).__name__
+            if isinstance(self.trunk, TDiffConfig):
+                got += " with causal_attn=False"
             raise ValueError(
                 "inference_truncate=True needs a causal DP-T trunk (TDiffConfig with "
-                f"causal_attn=True), got {self.trunk!r}"
+                f"causal_attn=True), got {got}"
             )
         if self.inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(
