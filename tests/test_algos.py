@@ -286,33 +286,12 @@ def test_inference_gelu_swaps_the_sampling_networks_gelu_only():
     assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.05 * (np.abs(b).max() + 1)
 
 
-def test_causal_dp_t_tokens_depend_on_no_later_token():
-    """What `inference_truncate` rests on: changing the later tokens of a causal DP-T's input
-    leaves every earlier output bit for bit, and the trunk run on the first n tokens gives
-    them to float rounding; without causal attention a later token does reach them."""
-    from wpjax.nn import TransformerForDiffusion
-
-    k = jax.random.split(jax.random.PRNGKey(0), 3)
-    x, cond = jax.random.normal(k[0], (3, 8, 2)), jax.random.normal(k[1], (3, 2, 4))
-    t = jnp.array([0, 40, 99])
-    for causal in (True, False):
-        net = TransformerForDiffusion(TDiffConfig.quick(obs_dim=4, causal_attn=causal))
-        p = net.init(k[2], x, t, cond)
-        full = np.asarray(net.apply(p, x, t, cond)[0])
-        later = np.asarray(net.apply(p, x.at[:, 5:].set(9.0), t, cond)[0])
-        if not causal:
-            assert np.abs(later[:, :5] - full[:, :5]).max() > 1e-4
-            continue
-        np.testing.assert_array_equal(later[:, :5], full[:, :5])
-        first = np.asarray(net.apply(p, x[:, :5], t, cond)[0])
-        np.testing.assert_allclose(first, full[:, :5], atol=1e-6)
-
-
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
 def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler):
     """Causal DP-T: `act` runs the network on n_obs_steps - 1 + n_action_steps tokens (by
     default) and returns the full-horizon sampler's actions from the same key, to float
-    rounding; the other trunks keep every token, and requiring it of them is an error."""
+    rounding (no token depends on a later one: test_nn's causality tests); the other trunks
+    keep every token, and requiring it of them is an error."""
     ds = tiny_dataset()
     cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["tdiff"], horizon=8, n_obs_steps=2,
                                     n_action_steps=3, num_inference_steps=4, sampler=sampler)
