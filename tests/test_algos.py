@@ -305,7 +305,7 @@ def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler):
     a, b = np.asarray(act(pol)(o)), np.asarray(act(full)(o))
     assert a.shape == b.shape == (3, 2) and np.abs(a - b).max() < 1e-5
     np.testing.assert_array_equal(a, np.asarray(act(pol)(o)))  # same key, same numbers
-    # the network's input in act: (1, 4, 2) tokens, not (1, 8, 2)
+    # the network's activations in act: (1, 4, C), not (1, 8, C)
     hlo = jax.jit(lambda o: pol.act(params, o, key=jax.random.PRNGKey(1))).lower(o).as_text()
     c = DIFF_TRUNKS["tdiff"].n_emb
     assert f"tensor<1x4x{c}xf32>" in hlo and f"tensor<1x8x{c}xf32>" not in hlo
