@@ -49,14 +49,15 @@ DP_TRUNKS = {
 def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
               precision: str | None = None, trunk: str = "dp-t",
               dtype: str | None = None, gelu: str | None = None,
-              truncate: bool | None = None) -> tuple[Policy, dict]:
+              full_horizon: bool = False) -> tuple[Policy, dict]:
     """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
     sampling with `sampler`-`steps`.
 
-    `precision`, `dtype`, `gelu`, `truncate`: the network's matmul algorithm, compute dtype,
-    GELU form and sampled tokens at sampling time (`DiffusionConfig.inference_precision`,
-    `inference_dtype`, `inference_gelu`, `inference_truncate`; None: JAX's default, float32,
-    the trained GELU, the executed tokens of a causal DP-T).
+    `precision`, `dtype`, `gelu`: the network's matmul algorithm, compute dtype and GELU form
+    at sampling time (`DiffusionConfig.inference_precision`, `inference_dtype`,
+    `inference_gelu`; None: JAX's default, float32, the trained GELU). `full_horizon`
+    denoises every token (`inference_truncate=False`); by default a causal DP-T runs on the
+    tokens its executed actions depend on.
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -68,7 +69,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     base = quick_cfg() if quick else paper_cfg()
     cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
                               inference_precision=precision, inference_dtype=dtype,
-                              inference_gelu=gelu, inference_truncate=truncate)
+                              inference_gelu=gelu,
+                              inference_truncate=False if full_horizon else None)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
@@ -91,7 +93,7 @@ def run(args: argparse.Namespace) -> dict:
     for sampler, steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, steps, params, args.precision,
                                    args.trunk, args.dtype, args.gelu,
-                                   truncate=False if args.full_horizon else None)
+                                   full_horizon=args.full_horizon)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue

@@ -252,7 +252,7 @@ def run(args: argparse.Namespace) -> dict:
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision,
                                    args.trunk, args.dtype, args.gelu,
-                                   truncate=False if args.full_horizon else None)
+                                   full_horizon=args.full_horizon)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
         extras = [x for x in (args.precision, args.dtype, args.gelu and f"{args.gelu} GELU",

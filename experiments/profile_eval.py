@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> dict:
     for sampler, n_steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, n_steps, params, args.precision,
                                    args.trunk, args.dtype, args.gelu,
-                                   truncate=False if args.full_horizon else None)
+                                   full_horizon=args.full_horizon)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
