@@ -30,6 +30,8 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
+from wpjax import linalg as wlinalg
+
 # ----------------------------------------------------------------------------- constants
 WINDOW = 512.0
 SIM_HZ = 100
@@ -290,6 +292,9 @@ class PushT(Env):
     ``done`` = 1 at step ``max_steps`` (or on success if ``terminate_on_success``).
     ``max_contacts``: contact rows kept in each solve (the deepest, see ``MAX_CONTACTS``), None
     for all 34.
+    ``unrolled_linalg``: lower MJX's 5x5 Cholesky factorisations and triangular solves as fused
+    arithmetic instead of LAPACK / cuSOLVER calls (``wpjax.linalg``; process-wide once any
+    PushT asks for it). Same math, last-bit rounding differences.
     """
 
     def __init__(
@@ -300,6 +305,7 @@ class PushT(Env):
         legacy: bool = True,
         solver_iterations: int = 4,
         max_contacts: int | None = MAX_CONTACTS,
+        unrolled_linalg: bool = True,
     ) -> None:
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -312,6 +318,8 @@ class PushT(Env):
         self.mj_model = mj
         self.model = mjx.put_model(mj)
         self._data0 = mjx.make_data(self.model)
+        if unrolled_linalg:
+            wlinalg.install_unrolled_lowerings()
 
     # brax API -------------------------------------------------------------
     @property

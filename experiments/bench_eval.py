@@ -16,6 +16,8 @@ the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`); `
 bfloat16` runs the whole network in bf16 at sampling time (`DiffusionConfig.inference_dtype`).
 DP-T runs its network on the 9 tokens its executed actions depend on (of 16;
 `DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP.
+`--library-linalg` keeps MJX's 5x5 factorisations and solves as LAPACK / cuSOLVER calls (the
+env's default lowers them as fused arithmetic, `wpjax.linalg`).
 """
 
 from __future__ import annotations
@@ -87,7 +89,7 @@ def dp_label(trunk: str, quick: bool, params: dict) -> str:
 
 def run(args: argparse.Namespace) -> dict:
     """Measure every (n_envs, sampler) pair; returns {"device", "rows"}."""
-    env = P.PushT(max_contacts=args.max_contacts)
+    env = P.PushT(max_contacts=args.max_contacts, unrolled_linalg=not args.library_linalg)
     rows = []
     params = None
     for sampler, steps in args.samplers:
@@ -116,7 +118,7 @@ def run(args: argparse.Namespace) -> dict:
             "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, "precision": args.precision, "dtype": args.dtype,
             "gelu": args.gelu, "full_horizon": args.full_horizon,
-            "rows": rows}
+            "linalg": "library" if args.library_linalg else "unrolled", "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
@@ -125,7 +127,7 @@ def to_markdown(result: dict) -> str:
     numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"),
                               result.get("full_horizon", False))
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), "
-             f"contact rows {contacts}", "",
+             f"contact rows {contacts}, env linalg {result.get('linalg', 'library')}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"
              " episodes/s (with policy) |", "|---|---|---|---|---|"]
     for r in result["rows"]:
@@ -154,6 +156,10 @@ def parser() -> argparse.ArgumentParser:
                    dest="max_contacts",
                    help=f"contact rows kept in the env's solve, or 'all' (default "
                         f"{P.MAX_CONTACTS}, the env's)")
+    p.add_argument("--library-linalg", action="store_true", dest="library_linalg",
+                   help="lower MJX's 5x5 Cholesky factorisations and triangular solves as "
+                        "LAPACK / cuSOLVER calls, as JAX does (default: as fused arithmetic, "
+                        "wpjax.linalg)")
     p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
     trunk_flag(p, "--trunk")
     numerics_flags(p)
