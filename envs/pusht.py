@@ -294,7 +294,8 @@ class PushT(Env):
     for all 34.
     ``unrolled_linalg``: lower MJX's 5x5 Cholesky factorisations and triangular solves as fused
     arithmetic instead of LAPACK / cuSOLVER calls (``wpjax.linalg``; process-wide once any
-    PushT asks for it). Same math, last-bit rounding differences.
+    PushT asks for it). Same math, last-bit rounding differences. Off by default: on a CPU it
+    makes the stepping faster but the compiles slower, and its GPU effect is not measured yet.
     """
 
     def __init__(
@@ -305,7 +306,7 @@ class PushT(Env):
         legacy: bool = True,
         solver_iterations: int = 4,
         max_contacts: int | None = MAX_CONTACTS,
-        unrolled_linalg: bool = True,
+        unrolled_linalg: bool = False,
     ) -> None:
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")

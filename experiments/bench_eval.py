@@ -16,8 +16,8 @@ the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`); `
 bfloat16` runs the whole network in bf16 at sampling time (`DiffusionConfig.inference_dtype`).
 DP-T runs its network on the 9 tokens its executed actions depend on (of 16;
 `DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP.
-`--library-linalg` keeps MJX's 5x5 factorisations and solves as LAPACK / cuSOLVER calls (the
-env's default lowers them as fused arithmetic, `wpjax.linalg`).
+`--unrolled-linalg` lowers MJX's 5x5 factorisations and solves as fused arithmetic instead of
+LAPACK / cuSOLVER calls (`PushT(unrolled_linalg=True)`, `wpjax.linalg`).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from experiments.common import (
     sampler_arg,
     trunk_flag,
 )
+from wpjax import linalg as wlinalg
 from wpjax.algos import diffusion
 from wpjax.algos.base import Policy
 from wpjax.evaluate import throughput
@@ -89,7 +90,7 @@ def dp_label(trunk: str, quick: bool, params: dict) -> str:
 
 def run(args: argparse.Namespace) -> dict:
     """Measure every (n_envs, sampler) pair; returns {"device", "rows"}."""
-    env = P.PushT(max_contacts=args.max_contacts, unrolled_linalg=not args.library_linalg)
+    env = P.PushT(max_contacts=args.max_contacts, unrolled_linalg=args.unrolled_linalg)
     rows = []
     params = None
     for sampler, steps in args.samplers:
@@ -118,7 +119,8 @@ def run(args: argparse.Namespace) -> dict:
             "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, "precision": args.precision, "dtype": args.dtype,
             "gelu": args.gelu, "full_horizon": args.full_horizon,
-            "linalg": "library" if args.library_linalg else "unrolled", "rows": rows}
+            # what is in place, not what was asked (an unknown JAX keeps the library calls)
+            "linalg": "unrolled" if wlinalg.installed("cuda") else "library", "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
@@ -156,10 +158,10 @@ def parser() -> argparse.ArgumentParser:
                    dest="max_contacts",
                    help=f"contact rows kept in the env's solve, or 'all' (default "
                         f"{P.MAX_CONTACTS}, the env's)")
-    p.add_argument("--library-linalg", action="store_true", dest="library_linalg",
+    p.add_argument("--unrolled-linalg", action="store_true", dest="unrolled_linalg",
                    help="lower MJX's 5x5 Cholesky factorisations and triangular solves as "
-                        "LAPACK / cuSOLVER calls, as JAX does (default: as fused arithmetic, "
-                        "wpjax.linalg)")
+                        "fused arithmetic (wpjax.linalg) instead of the LAPACK / cuSOLVER calls "
+                        "JAX makes by default")
     p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
     trunk_flag(p, "--trunk")
     numerics_flags(p)

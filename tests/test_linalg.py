@@ -64,7 +64,7 @@ def _hlo(fun, *args):
 def test_installed_lowering_replaces_the_library_calls_of_small_matrices_only():
     small, b = jnp.asarray(spd((4,), 5)), jnp.asarray(RNG.normal(size=(4, 5, 2)), jnp.float32)
     big = jnp.asarray(spd((2,), linalg.MAX_UNROLLED + 1))
-    was_installed = linalg.installed("cpu")  # a PushT built by an earlier test installs it
+    was_installed = linalg.installed("cpu")  # a PushT(unrolled_linalg=True) may have
     linalg.restore_lowerings()
     try:
         assert not linalg.installed("cpu")
@@ -90,10 +90,17 @@ def test_installed_lowering_replaces_the_library_calls_of_small_matrices_only():
     np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-4, atol=1e-4)
 
 
-def test_pusht_installs_it_and_its_step_has_no_library_call():
+def test_pusht_installs_it_on_request_and_its_step_then_has_no_library_call():
     from envs.pusht import PushT
 
-    env = PushT()
-    assert linalg.installed("cpu") and linalg.installed("cuda")
-    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))  # lowering needs shapes only
-    assert "custom_call" not in _hlo(lambda s: env.step(s, jnp.array([200.0, 300.0])).obs, state)
+    was_installed = linalg.installed("cpu")
+    try:
+        env = PushT(unrolled_linalg=True)
+        assert linalg.installed("cpu") and linalg.installed("cuda")
+        state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))  # lowering needs shapes only
+        step = _hlo(lambda s: env.step(s, jnp.array([200.0, 300.0])).obs, state)
+    finally:
+        if not was_installed:  # later tests run with JAX's own lowering, as PushT() does
+            linalg.restore_lowerings()
+        jax.clear_caches()
+    assert "custom_call" not in step

@@ -14,7 +14,8 @@ textbook algorithms written out entry by entry (`cholesky_unrolled`,
 `triangular_solve_unrolled`): plain elementwise HLO that XLA fuses. Larger or complex
 matrices keep JAX's own lowering. The math is the same; the float rounding can differ in the
 last bits. A failed factorisation gives NaN from the first non-positive pivot on (the
-libraries' path turns the whole matrix into NaN). `envs.pusht.PushT` installs it.
+libraries' path turns the whole matrix into NaN). `envs.pusht.PushT(unrolled_linalg=True)`
+installs it.
 
 The registration is process-wide and lasts until `restore_lowerings()`; it changes only
 programs lowered afterwards (`jax.clear_caches()` drops those compiled before). It uses JAX's
