@@ -132,17 +132,19 @@ def install_unrolled_lowerings(platforms: Sequence[str] = PLATFORMS) -> bool:
     mlir = _table()
     if mlir is None:
         return False
+    todo = []  # (platform, primitive, unrolled form, previous entry, rule to fall back on)
     for prim, unrolled in zip(_primitives(), (cholesky_unrolled, triangular_solve_unrolled)):
         for platform in platforms:
             if (platform, prim) in _saved:
                 continue
-            table = mlir._platform_specific_lowerings[platform]
-            previous = table.get(prim)
+            previous = mlir._platform_specific_lowerings[platform].get(prim)
             fallback = previous or mlir._lowerings.get(prim)
             if fallback is None or not hasattr(fallback, "rule"):
-                return False
-            _saved[(platform, prim)] = previous
-            mlir.register_lowering(prim, _rule(mlir, unrolled, fallback.rule), platform=platform)
+                return False  # checked for all before anything is registered
+            todo.append((platform, prim, unrolled, previous, fallback.rule))
+    for platform, prim, unrolled, previous, fallback in todo:
+        _saved[(platform, prim)] = previous
+        mlir.register_lowering(prim, _rule(mlir, unrolled, fallback), platform=platform)
     return True
 
 
