@@ -21,6 +21,7 @@ The agent passes through the walls, as in the original.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import jax
@@ -296,6 +297,8 @@ class PushT(Env):
     arithmetic instead of LAPACK / cuSOLVER calls (``wpjax.linalg``; process-wide once any
     PushT asks for it). Same math, last-bit rounding differences. Off by default: on a CPU it
     makes the stepping faster but the compiles slower, and its GPU effect is not measured yet.
+    A JAX whose lowering table wpjax.linalg does not know keeps the library calls, with a
+    RuntimeWarning.
     """
 
     def __init__(
@@ -319,8 +322,10 @@ class PushT(Env):
         self.mj_model = mj
         self.model = mjx.put_model(mj)
         self._data0 = mjx.make_data(self.model)
-        if unrolled_linalg:
-            wlinalg.install_unrolled_lowerings()
+        if unrolled_linalg and not wlinalg.install_unrolled_lowerings():
+            warnings.warn("unrolled_linalg=True: this JAX's lowering table is not the one "
+                          "wpjax.linalg knows; MJX keeps its LAPACK / cuSOLVER calls",
+                          RuntimeWarning, stacklevel=2)
 
     # brax API -------------------------------------------------------------
     @property

@@ -104,3 +104,11 @@ def test_pusht_installs_it_on_request_and_its_step_then_has_no_library_call():
             linalg.restore_lowerings()
         jax.clear_caches()
     assert "custom_call" not in step
+
+
+def test_pusht_warns_where_the_lowering_cannot_be_installed(monkeypatch):
+    from envs.pusht import PushT
+
+    monkeypatch.setattr(linalg, "_table", lambda: None)  # a JAX whose table is unknown
+    with pytest.warns(RuntimeWarning, match="keeps its LAPACK"):
+        PushT(unrolled_linalg=True)
