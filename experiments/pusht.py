@@ -188,12 +188,14 @@ def evaluate_method(
     starts.
     """
     from wpjax.evaluate import rollout_seeds
+    from wpjax.xla import env_jit
 
     k_starts, k_policy = jax.random.split(key)
     random_starts = jax.vmap(lambda k: P.sample_initial_state(key=k))(
         jax.random.split(k_starts, n_envs))
     starts = jnp.concatenate([random_starts, protocol_starts(preset.n_protocol)])
-    init = jax.vmap(env.reset_to_state)(starts)
+    # compiled: MJX dispatched op by op under a bare vmap took 70 s for 6 starts on a CPU
+    init = env_jit(jax.vmap(env.reset_to_state))(starts)
     rec = rollout_seeds(env, policy, params, n_envs=starts.shape[0], key=k_policy,
                         init_state=init, final_info_keys=("max_coverage",),
                         success_key="success", record_states=preset.n_record,

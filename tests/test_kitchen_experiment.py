@@ -122,21 +122,27 @@ def test_help_lists_every_flag(capsys):
 
 
 def test_tiny_run_end_to_end(tmp_path, capsys):
+    # the two algorithms (VQ-BeT; BeT, here with the wavelet trunk): BeT with MinGPT is
+    # wavelet_bet's code path with another trunk (tests/test_algos.py trains both trunks)
+    methods = ("vqbet", "wavelet_bet")
     out, data = tmp_path / "run", tmp_path / "demos.npz"
     argv = ["--preset", "tiny", "--seeds", "2", "--n-envs", "4", "--out", str(out),
-            "--data", str(data)]
+            "--data", str(data), "--methods", ",".join(methods)]
     X.main(argv)
     assert data.exists()
+    names = [X.METHOD_NAMES[m] for m in methods]
     for stem in ("table1", "table2"):
         md = (out / f"{stem}.md").read_text()
-        assert "(paper, reference)" in md and "BeT" in md and "Wavelet-BeT (ours)" in md
+        assert "(paper, reference)" in md and all(n in md for n in names)
         j = json.loads((out / f"{stem}.json").read_text())
         assert j["std"].startswith("sample std")
         with open(out / f"{stem}.csv") as fh:
             rows = list(csv.DictReader(fh))
-        assert {r["method"] for r in rows} >= {"BeT", "VQ-BeT", "Wavelet-BeT (ours)"}
+        measured = {r["method"] for r in rows if "reference" not in r["method"]
+                    and not r["method"].startswith("Demonstrations")}
+        assert measured == set(names)
     t1 = {r["method"]: r for r in json.loads((out / "table1.json").read_text())["rows"]}
-    for name in ("BeT", "VQ-BeT", "Wavelet-BeT (ours)"):
+    for name in names:
         c = t1[name]["cells"]
         assert c["T1"]["n"] == 2 and all(0.0 <= c[f"T{n}"]["mean"] <= 1.0 for n in range(1, 6))
         assert c["T1"]["mean"] >= c["T2"]["mean"] >= c["T5"]["mean"]
@@ -144,19 +150,19 @@ def test_tiny_run_end_to_end(tmp_path, capsys):
     demo_bits = t2["Demonstrations (ours, 6)"]["cells"][X.ENT_COL]["mean"]
     assert 0.0 < demo_bits <= math.log2(6) + 1e-9
     res = json.loads((out / "results.json").read_text())
-    assert res["n_envs"] == 4 and res["seeds"] == [0, 1]
+    assert res["n_envs"] == 4 and res["seeds"] == [0, 1] and res["methods"] == list(methods)
     assert res["demos"]["entropy_bits"] == pytest.approx(demo_bits)
-    for m in X.MAIN_METHODS:
+    for m in methods:
         z = np.load(out / m / "task_orders.npz")
         assert z["task_order"].shape == (2, 4, 7)
         assert len(res["per_seed"][m]["T1"]) == 2
         assert (out / m / "metrics.jsonl").exists()
     with open(out / "results.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 3 * 2
+        assert len(list(csv.DictReader(fh))) == len(methods) * 2
     for png in ("t_bars.png", "task_orders.png", "training_curves.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((out / "status.json").read_text()) == {"finished": True}
     # resume: finished methods are not retrained, their evaluations are reused
     capsys.readouterr()
     X.main(argv + ["--resume"])
-    assert capsys.readouterr().out.count("evaluated before, reusing") == 3
+    assert capsys.readouterr().out.count("evaluated before, reusing") == len(methods)

@@ -95,9 +95,7 @@ def test_plan_distribution_exact_entropy_in_bits():
 
 
 @pytest.mark.slow
-def test_collect_566_entropy(request):
-    if "slow" not in (request.config.getoption("-m") or ""):
-        pytest.skip("slow: run with -m slow")
+def test_collect_566_entropy():
     ds = E.collect(566, key=jax.random.PRNGKey(0), batch=283)
     meta = json.loads(ds["meta"])
     assert meta["success_rate"] > 0.9

@@ -16,6 +16,13 @@ def env() -> P.PushT:
 
 
 @pytest.fixture(scope="module")
+def reset(env):
+    """Jitted batched reset: keys (B, 2) -> State (one compile per B; eager MJX under vmap
+    dispatches op by op and took a minute for 8 envs)."""
+    return jax.jit(jax.vmap(env.reset))
+
+
+@pytest.fixture(scope="module")
 def roll(env):
     """Jitted batched rollout: state5 (B, 5), actions (B, T, 2), legacy (B,) bool ->
     (state after reset, per-step dict of (B, T, ...)). One compile per (B, T)."""
@@ -97,9 +104,9 @@ def test_keypoints_follow_pose():
     np.testing.assert_allclose(kp, np.stack([-loc[:, 1], loc[:, 0]], 1), atol=1e-4)
 
 
-def test_observation_of_the_original_state_is_the_env_obs(env):
+def test_observation_of_the_original_state_is_the_env_obs(reset):
     # the env's obs is `observation` of its 5-d state (angle wrapped there: same keypoints)
-    st = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), 8))
+    st = reset(jax.random.split(jax.random.PRNGKey(3), 8))
     obs = np.asarray(jax.vmap(P.observation)(st.info["state"]))
     np.testing.assert_allclose(obs, np.asarray(st.obs), atol=1e-3)
     with pytest.raises(ValueError, match="state5"):
@@ -113,7 +120,7 @@ def test_pose_cog_roundtrip():
 
 
 # ----------------------------------------------------------------------------- reset
-def test_reset_distribution_ranges(env):
+def test_reset_distribution_ranges(env, reset):
     keys = jax.random.split(jax.random.PRNGKey(0), 512)
     s5 = np.asarray(jax.vmap(lambda k: P.sample_initial_state(key=k))(keys))
     assert np.all(s5[:, :2] == np.round(s5[:, :2]))
@@ -122,7 +129,7 @@ def test_reset_distribution_ranges(env):
     assert s5[:, :4].max() > 380  # the whole range is used
     ang = s5[:, 4]
     assert abs(ang.mean() + np.pi) < 0.8 and 5.0 < ang.std() < 7.5  # N(-pi, (2 pi)^2)
-    st = jax.jit(jax.vmap(env.reset))(keys[:8])
+    st = reset(keys[:8])
     assert st.obs.shape == (8, 20) and st.obs.shape[-1] == env.observation_size
     assert env.action_size == 2
     assert np.all(np.asarray(st.info["step"]) == 0)

@@ -39,6 +39,12 @@ def test_expert_solves_fixed_starts(data):
         assert float(P.coverage(data["state"][e - 1, 2:])) > 0.9
 
 
+def test_collect_is_deterministic(data):
+    again = E.collect(3, key=jax.random.PRNGKey(0), batch=3, starts=STARTS)
+    for name in ("obs", "action", "state", "episode_ends"):
+        np.testing.assert_array_equal(again[name], data[name])
+
+
 def test_collect_format(data):
     n = len(data["obs"])
     assert data["obs"].shape == (n, 20) and data["obs"].dtype == np.float32
