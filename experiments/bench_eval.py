@@ -15,7 +15,10 @@ the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md). `--precision BF16_BF1
 the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`); `--dtype
 bfloat16` runs the whole network in bf16 at sampling time (`DiffusionConfig.inference_dtype`).
 DP-T runs its network on the 9 tokens its executed actions depend on (of 16;
-`DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP.
+`DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP. It encodes
+the observations' part of its condition memory once per policy call
+(`DiffusionConfig.inference_cache_condition`); `--no-condition-cache` re-encodes it at every
+denoising step, as the trained network's call does.
 `--unrolled-linalg` lowers MJX's 5x5 factorisations and solves as fused arithmetic instead of
 LAPACK / cuSOLVER calls (`PushT(unrolled_linalg=True)`, `wpjax.linalg`).
 """
@@ -52,7 +55,8 @@ DP_TRUNKS = {
 def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
               precision: str | None = None, trunk: str = "dp-t",
               dtype: str | None = None, gelu: str | None = None,
-              full_horizon: bool = False) -> tuple[Policy, dict]:
+              full_horizon: bool = False,
+              condition_cache: bool = True) -> tuple[Policy, dict]:
     """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
     sampling with `sampler`-`steps`.
 
@@ -60,7 +64,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     at sampling time (`DiffusionConfig.inference_precision`, `inference_dtype`,
     `inference_gelu`; None: JAX's default, float32, the trained GELU). `full_horizon`
     denoises every token (`inference_truncate=False`); by default a causal DP-T runs on the
-    tokens its executed actions depend on.
+    tokens its executed actions depend on. `condition_cache=False` encodes DP-T's whole
+    condition memory at every denoising step (`inference_cache_condition=False`).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -73,7 +78,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
                               inference_precision=precision, inference_dtype=dtype,
                               inference_gelu=gelu,
-                              inference_truncate=False if full_horizon else None)
+                              inference_truncate=False if full_horizon else None,
+                              inference_cache_condition=None if condition_cache else False)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
@@ -96,7 +102,8 @@ def run(args: argparse.Namespace) -> dict:
     for sampler, steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, steps, params, args.precision,
                                    args.trunk, args.dtype, args.gelu,
-                                   full_horizon=args.full_horizon)
+                                   full_horizon=args.full_horizon,
+                                   condition_cache=not args.no_condition_cache)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
@@ -119,6 +126,7 @@ def run(args: argparse.Namespace) -> dict:
             "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, "precision": args.precision, "dtype": args.dtype,
             "gelu": args.gelu, "full_horizon": args.full_horizon,
+            "condition_cache": not args.no_condition_cache,
             # what is in place, not what was asked (an unknown JAX keeps the library calls)
             "linalg": "unrolled" if wlinalg.installed("cuda") else "library", "rows": rows}
 
@@ -127,7 +135,8 @@ def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
     contacts = result.get("max_contacts") or "all"
     numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"),
-                              result.get("full_horizon", False))
+                              result.get("full_horizon", False),
+                              result.get("condition_cache", True))
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), "
              f"contact rows {contacts}, env linalg {result.get('linalg', 'library')}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"

@@ -252,11 +252,13 @@ def run(args: argparse.Namespace) -> dict:
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision,
                                    args.trunk, args.dtype, args.gelu,
-                                   full_horizon=args.full_horizon)
+                                   full_horizon=args.full_horizon,
+                                   condition_cache=not args.no_condition_cache)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
         extras = [x for x in (args.precision, args.dtype, args.gelu and f"{args.gelu} GELU",
-                              args.full_horizon and "all horizon tokens") if x]
+                              args.full_horizon and "all horizon tokens",
+                              args.no_condition_cache and "condition encoded every step") if x]
         if extras:
             label += f" ({', '.join(extras)})"
         for n in args.dp_envs:

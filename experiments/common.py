@@ -102,9 +102,10 @@ def sampler_arg(s: str) -> tuple[str, int]:
 
 
 def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
-    """Add `{prefix}precision`, `{prefix}dtype`, `{prefix}gelu` and `{prefix}full-horizon`
-    (dests `precision`, `dtype`, `gelu`, `full_horizon`): a DP network's matmul algorithm,
-    compute dtype, GELU form and sampled tokens at sampling time."""
+    """Add `{prefix}precision`, `{prefix}dtype`, `{prefix}gelu`, `{prefix}full-horizon` and
+    `{prefix}no-condition-cache` (dests `precision`, `dtype`, `gelu`, `full_horizon`,
+    `no_condition_cache`): a DP network's matmul algorithm, compute dtype, GELU form, sampled
+    tokens and condition encoding at sampling time."""
     p.add_argument(f"{prefix}precision", default=None, dest="precision", metavar="PRESET",
                    help="matmul algorithm of the policy network at sampling time, a "
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
@@ -125,14 +126,21 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "=False); by default a causal DP-T runs its network on the first "
                         "n_obs_steps - 1 + n_action_steps tokens only, which the executed "
                         "actions depend on (same actions up to float rounding)")
+    p.add_argument(f"{prefix}no-condition-cache", action="store_true", dest="no_condition_cache",
+                   help="encode DP-T's whole condition memory at every denoising step, as "
+                        "trained (DiffusionConfig.inference_cache_condition=False); by default "
+                        "the observations' cross-attention keys and values are computed once "
+                        "per policy call and each step encodes only the time token (same "
+                        "actions up to float rounding)")
 
 
 def numerics_label(precision: str | None, dtype: str | None, gelu: str | None = None,
-                   full_horizon: bool = False) -> str:
+                   full_horizon: bool = False, condition_cache: bool = True) -> str:
     """'matmuls default, float32'-style words for a DP network's sampling numerics."""
     label = f"matmuls {precision or 'default'}, {dtype or 'float32'}"
     label += f", {gelu} GELU" if gelu else ""
-    return label + (", all horizon tokens" if full_horizon else "")
+    label += ", all horizon tokens" if full_horizon else ""
+    return label + ("" if condition_cache else ", condition encoded every step")
 
 
 def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:

@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> dict:
     for sampler, n_steps in args.samplers:
         policy, params = dp_policy(args.quick, sampler, n_steps, params, args.precision,
                                    args.trunk, args.dtype, args.gelu,
-                                   full_horizon=args.full_horizon)
+                                   full_horizon=args.full_horizon,
+                                   condition_cache=not args.no_condition_cache)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
@@ -118,6 +119,7 @@ def run(args: argparse.Namespace) -> dict:
             "policy": dp_label(args.trunk, args.quick, params),
             "precision": args.precision, "dtype": args.dtype, "gelu": args.gelu,
             "full_horizon": args.full_horizon,
+            "condition_cache": not args.no_condition_cache,
             "command_buffers": bool(args.command_buffers), "rows": rows}
 
 
@@ -125,7 +127,8 @@ def to_markdown(result: dict, top: int = 14) -> str:
     """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
     and primitive tables."""
     numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"),
-                              result.get("full_horizon", False))
+                              result.get("full_horizon", False),
+                              result.get("condition_cache", True))
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics})", ""]
     for r in result["rows"]:
         lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,

@@ -317,6 +317,73 @@ def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler):
             dataclasses.replace(wavelet, trunk=trunk, inference_truncate=True)
 
 
+def _sub_jaxprs(params: dict):
+    """The jaxprs among an equation's params (scan bodies, pjit calls, cond branches)."""
+    from jax.extend import core as jcore
+
+    for v in params.values():
+        for x in v if isinstance(v, tuple | list) else (v,):
+            if isinstance(x, jcore.ClosedJaxpr):
+                yield x.jaxpr
+            elif isinstance(x, jcore.Jaxpr):
+                yield x
+
+
+def _batched_dots(jaxpr, batch: int) -> int:
+    """dot_generals in `jaxpr` (sub-jaxprs included) whose first operand has `batch` rows."""
+    n = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general" and eqn.invars[0].aval.shape[:1] == (batch,):
+            n += 1
+        for sub in _sub_jaxprs(eqn.params):
+            n += _batched_dots(sub, batch)
+    return n
+
+
+def _scan_body(jaxpr):
+    """The (first) scan's body in `jaxpr`, looking inside nested calls."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            return eqn.params["jaxpr"].jaxpr
+        for sub in _sub_jaxprs(eqn.params):
+            if (body := _scan_body(sub)) is not None:
+                return body
+    return None
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_inference_cache_condition_encodes_the_observations_once(sampler):
+    """DP-T: `act` computes the observations' cross-attention keys and values once per call
+    (by default): the same actions as encoding the whole memory at every denoising step, and
+    under vmap over envs the denoising loop no longer runs the condition encoder or the memory
+    projections per env (only the time token's, which all envs share)."""
+    ds = tiny_dataset()
+    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["tdiff"], horizon=8, n_obs_steps=2,
+                                    n_action_steps=3, num_inference_steps=4, sampler=sampler)
+    off_cfg = dataclasses.replace(cfg, inference_cache_condition=False)
+    assert diffusion.caches_condition(cfg) and not diffusion.caches_condition(off_cfg)
+    pol, off = diffusion.make_policy(cfg), diffusion.make_policy(off_cfg)
+    params = pol.init(jax.random.PRNGKey(0), ds)
+    envs = 7
+    obs = jnp.asarray(ds.obs[: 2 * envs]).reshape(envs, 2, -1)
+    keys = jax.random.split(jax.random.PRNGKey(1), envs)
+
+    def vact(p):
+        return jax.vmap(lambda o, k: p.act(params, o, key=k))
+
+    a, b = np.asarray(jax.jit(vact(pol))(obs, keys)), np.asarray(jax.jit(vact(off))(obs, keys))
+    assert a.shape == (envs, 3, 2) and np.abs(a - b).max() < 1e-5
+    per_step = {name: _batched_dots(_scan_body(jax.make_jaxpr(vact(p))(obs, keys).jaxpr), envs)
+                for name, p in (("cache", pol), ("off", off))}
+    # per env and step, no longer: the obs embedding, the encoder MLP (fc, out) and every
+    # layer's memory keys and values
+    assert per_step["off"] - per_step["cache"] == 3 + 2 * DIFF_TRUNKS["tdiff"].n_layer
+    with pytest.raises(ValueError, match="inference_cache_condition=True needs a DP-T"):
+        dataclasses.replace(cfg, trunk=DIFF_TRUNKS["wavelet"], inference_cache_condition=True)
+    wavelet = dataclasses.replace(cfg, trunk=DIFF_TRUNKS["wavelet"], horizon=4, n_action_steps=2)
+    assert not diffusion.caches_condition(wavelet)
+
+
 # ----------------------------------------------------------------------------- VQ-BeT
 
 from wpjax.algos import vqbet  # noqa: E402

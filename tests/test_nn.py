@@ -122,6 +122,44 @@ def test_tdiff_shapes_and_scalar_timestep():
     np.testing.assert_allclose(out2, out3, atol=1e-6)
 
 
+def test_tdiff_condition_key_values_give_the_same_output():
+    """The observations' cross-attention keys and values, computed once, replace `cond`: the
+    same epsilon at any step (scalar or per-sample), in float32 and bf16; misuse is an error."""
+    cfg = _tiny_tdiff()
+    model = TransformerForDiffusion(cfg)
+    k1, k2, k3 = jax.random.split(KEY, 3)
+    s = jax.random.normal(k1, (3, cfg.horizon, ACT_DIM))
+    c = jax.random.normal(k2, (3, cfg.n_obs_steps, OBS_DIM))
+    v = model.init(KEY, s, jnp.zeros((3,)), c)
+    v = jax.tree.map(lambda p: p + 0.05 * jax.random.normal(k3, p.shape), v)  # no zero biases
+    kv = model.apply(v, c, method=TransformerForDiffusion.condition_key_values)
+    hs = cfg.n_emb // cfg.n_head
+    assert len(kv) == cfg.n_layer
+    assert all(a.shape == (3, cfg.n_obs_steps, cfg.n_head, hs) for pair in kv for a in pair)
+    call = jax.jit(lambda s, t, kv: model.apply(v, s, t, None, cond_kv=kv)[0])
+    for t in (jnp.array(7), jnp.array([0, 5, 99])):
+        want = model.apply(v, s, t, c)[0]
+        np.testing.assert_allclose(call(s, t, kv), want, rtol=1e-5, atol=1e-6)
+    vb = jax.tree.map(lambda p: p.astype(jnp.bfloat16), v)
+    kvb = model.apply(vb, c.astype(jnp.bfloat16),
+                      method=TransformerForDiffusion.condition_key_values)
+    got = model.apply(vb, s[:, :5].astype(jnp.bfloat16), 3, None, cond_kv=kvb)[0]
+    want = model.apply(vb, s[:, :5].astype(jnp.bfloat16), 3, c.astype(jnp.bfloat16))[0]
+    assert got.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(want, np.float32),
+                               atol=0.05)
+    with pytest.raises(ValueError, match="cond_kv replaces cond"):
+        model.apply(v, s, 3, c, cond_kv=kv)
+    with pytest.raises(ValueError, match="cond_kv replaces cond"):
+        model.apply(v, s, 3, None, cond_kv=kv, deterministic=False, rngs={"dropout": KEY})
+    with pytest.raises(ValueError, match="pass cond"):
+        model.apply(v, s, 3, None)
+    with pytest.raises(ValueError, match="layers"):
+        model.apply(v, s, 3, None, cond_kv=kv[:1])
+    with pytest.raises(ValueError, match="cond_kv keys"):
+        model.apply(v, s[:2], 3, None, cond_kv=kv)  # keys of 3 samples for a batch of 2
+
+
 def test_dpwavelet_shapes_levels_and_aux():
     cfg = _tiny_dp()
     assert cfg.levels == 2 and DPWaveletConfig.pusht().levels == 5  # floor(n_layer/2) + 1

@@ -15,7 +15,10 @@ calls at sampling time only; `inference_dtype="bfloat16"` runs those calls wholl
 (parameters cast once per policy call, activations bf16, LayerNorm statistics in f32) while
 the sampler's own update stays float32; `inference_gelu="tanh"` samples the DP-T trunk with
 GELU's tanh form, which XLA fuses into the matmul before it on a GPU. Training and the loss
-keep float32, JAX's default and the exact GELU.
+keep float32, JAX's default and the exact GELU. A DP-T trunk's observation tokens enter only
+through its cross-attention keys and values, so sampling computes those once per policy call
+(`inference_cache_condition`; exact up to float rounding) and each denoising step encodes only
+the time token.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ __all__ = [
     "sample",
     "sampled_tokens",
     "truncation_is_exact",
+    "caches_condition",
     "ddpm_step",
     "ddim_step",
     "make_policy",
@@ -106,6 +110,12 @@ class DiffusionConfig:
     # False: all `horizon` tokens, as DP. The initial noise keeps its full shape, so the same
     # key draws the same numbers either way.
     inference_truncate: bool | None = None
+    # encode the observations' part of DP-T's condition memory (their tokens and every layer's
+    # cross-attention keys and values of them) once per policy call instead of at every
+    # denoising step; each step then encodes only the time token, which under vmap over envs
+    # all envs share. Same actions up to float rounding. None: on for a TDiffConfig trunk;
+    # True: required (else a ValueError); False: the network as trained, every step.
+    inference_cache_condition: bool | None = None
 
     def __post_init__(self) -> None:
         if self.inference_gelu is not None:
@@ -122,6 +132,11 @@ class DiffusionConfig:
             raise ValueError(
                 "inference_truncate=True needs a causal DP-T trunk (TDiffConfig with "
                 f"causal_attn=True), got {got}"
+            )
+        if self.inference_cache_condition and not isinstance(self.trunk, TDiffConfig):
+            raise ValueError(
+                "inference_cache_condition=True needs a DP-T trunk (TDiffConfig), got "
+                f"{type(self.trunk).__name__}"
             )
         if self.inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(
@@ -168,6 +183,12 @@ def sampled_tokens(config: DiffusionConfig) -> int:
     if truncate is None:
         truncate = truncation_is_exact(config.trunk)
     return config.n_obs_steps - 1 + config.n_action_steps if truncate else config.horizon
+
+
+def caches_condition(config: DiffusionConfig) -> bool:
+    """Whether `act` encodes the observations' condition once per call (DP-T trunks)."""
+    cache = config.inference_cache_condition
+    return isinstance(config.trunk, TDiffConfig) if cache is None else cache
 
 
 def pusht() -> DiffusionConfig:
@@ -317,6 +338,7 @@ def make_policy(config: DiffusionConfig) -> Policy:
         raise TypeError(f"config must be a DiffusionConfig, got {type(config).__name__}")
     h, to, na = config.horizon, config.n_obs_steps, config.n_action_steps
     keep = sampled_tokens(config)
+    cache = caches_condition(config)
     sched = make_schedule(config.num_train_timesteps)
     clip = config.clip_sample_range if config.clip_sample else None
 
@@ -375,10 +397,18 @@ def make_policy(config: DiffusionConfig) -> Policy:
                                else p, net)
             cond = cond.astype(dt)
 
+        cond_kv = None
+        if cache:  # the observations' keys and values, once for all denoising steps
+            with precision():
+                cond_kv = trunk.apply(net, cond, method=type(trunk).condition_key_values)
+
         def eps_fn(x, t):
             with precision():
-                eps = trunk.apply(net, x[:, :keep].astype(cond.dtype), jnp.full((1,), t), cond,
-                                  deterministic=True)[0]
+                x_in, t_in = x[:, :keep].astype(cond.dtype), jnp.full((1,), t)
+                if cache:
+                    eps = trunk.apply(net, x_in, t_in, None, cond_kv=cond_kv)[0]
+                else:
+                    eps = trunk.apply(net, x_in, t_in, cond, deterministic=True)[0]
             # tokens after `keep` are never executed and influence no earlier one: their
             # epsilon is left at 0 (their values are discarded)
             return jnp.pad(eps.astype(x.dtype), ((0, 0), (0, h - keep), (0, 0)))

@@ -84,6 +84,9 @@ class MultiHeadAttention(nn.Module):
 
     `mask` is boolean, broadcastable to `(B, heads, Tq, Tk)`, True = attend. Masked logits are
     set to the dtype minimum, so their softmax weight is exactly 0 (masks stay exact).
+    `key_values(x_kv)` is the keys and values alone, each `(B, Tk, heads, C / heads)`; passing
+    them back as `kv` (with `x_kv=None`) attends to them without projecting again, e.g. to a
+    condition memory that several calls share.
     """
 
     n_embd: int
@@ -91,33 +94,47 @@ class MultiHeadAttention(nn.Module):
     attn_pdrop: float = 0.1
     resid_pdrop: float = 0.1
 
-    @nn.compact
-    def __call__(
-        self,
-        x_q: jax.Array,
-        x_kv: jax.Array,
-        mask: jax.Array | None = None,
-        *,
-        deterministic: bool = True,
-    ) -> jax.Array:
+    def setup(self) -> None:
         if self.n_embd % self.n_head != 0:
             raise ValueError(
                 f"n_embd={self.n_embd} must be divisible by n_head={self.n_head}"
             )
-        b, tq, _ = x_q.shape
-        tk = x_kv.shape[1]
+        self.query = dense(self.n_embd)
+        self.key = dense(self.n_embd)
+        self.value = dense(self.n_embd)
+        self.proj = dense(self.n_embd)
+        # named as the compact form named them, so dropout draws the same masks
+        self.Dropout_0 = nn.Dropout(self.attn_pdrop)
+        self.Dropout_1 = nn.Dropout(self.resid_pdrop)
+
+    def key_values(self, x_kv: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`(B, Tk, C)` -> keys, values, each `(B, Tk, heads, C / heads)`."""
+        b, tk, _ = x_kv.shape
         h, hs = self.n_head, self.n_embd // self.n_head
-        q = dense(self.n_embd, name="query")(x_q).reshape(b, tq, h, hs)
-        k = dense(self.n_embd, name="key")(x_kv).reshape(b, tk, h, hs)
-        v = dense(self.n_embd, name="value")(x_kv).reshape(b, tk, h, hs)
+        return (self.key(x_kv).reshape(b, tk, h, hs), self.value(x_kv).reshape(b, tk, h, hs))
+
+    def __call__(
+        self,
+        x_q: jax.Array,
+        x_kv: jax.Array | None,
+        mask: jax.Array | None = None,
+        *,
+        deterministic: bool = True,
+        kv: tuple[jax.Array, jax.Array] | None = None,
+    ) -> jax.Array:
+        if (x_kv is None) == (kv is None):
+            raise ValueError("pass exactly one of x_kv (to project) and kv (projected)")
+        b, tq, _ = x_q.shape
+        h, hs = self.n_head, self.n_embd // self.n_head
+        q = self.query(x_q).reshape(b, tq, h, hs)
+        k, v = self.key_values(x_kv) if kv is None else kv
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hs)
         if mask is not None:
             logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
         att = jax.nn.softmax(logits, axis=-1)
-        att = nn.Dropout(self.attn_pdrop)(att, deterministic=deterministic)
+        att = self.Dropout_0(att, deterministic=deterministic)
         y = jnp.einsum("bhqk,bkhd->bqhd", att, v).reshape(b, tq, self.n_embd)
-        y = dense(self.n_embd, name="proj")(y)
-        return nn.Dropout(self.resid_pdrop)(y, deterministic=deterministic)
+        return self.Dropout_1(self.proj(y), deterministic=deterministic)
 
 
 class MLP(nn.Module):
@@ -205,6 +222,8 @@ class DecoderLayer(nn.Module):
     Every dropout, attention weights included, uses `pdrop` (DP's p_drop_attn). `gelu` is
     torch's exact ``"erf"`` form, or ``"tanh"``: its approximation, which XLA fuses into the
     `fc` matmul on a GPU (cuBLASLt epilogue) instead of a pass over the 4C-wide activations.
+    `memory_key_values(memory)` projects the memory for the cross-attention once; pass the
+    result as `memory_kv` (with `memory=None`) to reuse it (the same layer, same numbers).
     """
 
     n_embd: int
@@ -212,30 +231,43 @@ class DecoderLayer(nn.Module):
     pdrop: float = 0.1
     gelu: str = "erf"
 
-    @nn.compact
+    def setup(self) -> None:
+        p = self.pdrop
+        self.ln1 = layer_norm()
+        self.self_attn = MultiHeadAttention(self.n_embd, self.n_head, p, p)
+        self.ln2 = layer_norm()
+        self.cross_attn = MultiHeadAttention(self.n_embd, self.n_head, p, p)
+        self.ln3 = layer_norm()
+        self.fc = dense(4 * self.n_embd)
+        self.out = dense(self.n_embd)
+        self.Dropout_0 = nn.Dropout(p)  # the compact form's names: the same dropout masks
+        self.Dropout_1 = nn.Dropout(p)
+
+    def memory_key_values(self, memory: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`(B, S, C)` memory -> the cross-attention's keys and values `(B, S, heads, C/heads)`."""
+        check_rank("memory", memory, 3, "(batch, cond_tokens, channels)")
+        return self.cross_attn.key_values(memory)
+
     def __call__(
         self,
         x: jax.Array,
-        memory: jax.Array,
+        memory: jax.Array | None,
         mask: jax.Array | None = None,
         mem_mask: jax.Array | None = None,
         *,
         deterministic: bool = True,
+        memory_kv: tuple[jax.Array, jax.Array] | None = None,
     ) -> jax.Array:
         check_rank("x", x, 3, "(batch, time, channels)")
-        check_rank("memory", memory, 3, "(batch, cond_tokens, channels)")
-        p = self.pdrop
-        h = layer_norm("ln1")(x)
-        x = x + MultiHeadAttention(self.n_embd, self.n_head, p, p, name="self_attn")(
-            h, h, mask, deterministic=deterministic
-        )
-        x = x + MultiHeadAttention(self.n_embd, self.n_head, p, p, name="cross_attn")(
-            layer_norm("ln2")(x), memory, mem_mask, deterministic=deterministic
-        )
-        h = dense(4 * self.n_embd, name="fc")(layer_norm("ln3")(x))
-        h = nn.gelu(h, approximate=gelu_is_tanh(self.gelu))
-        h = nn.Dropout(p)(h, deterministic=deterministic)
-        h = nn.Dropout(p)(dense(self.n_embd, name="out")(h), deterministic=deterministic)
+        if memory is not None:
+            check_rank("memory", memory, 3, "(batch, cond_tokens, channels)")
+        h = self.ln1(x)
+        x = x + self.self_attn(h, h, mask, deterministic=deterministic)
+        x = x + self.cross_attn(self.ln2(x), memory, mem_mask, deterministic=deterministic,
+                                kv=memory_kv)
+        h = nn.gelu(self.fc(self.ln3(x)), approximate=gelu_is_tanh(self.gelu))
+        h = self.Dropout_0(h, deterministic=deterministic)
+        h = self.Dropout_1(self.out(h), deterministic=deterministic)
         return x + h
 
 

@@ -51,29 +51,52 @@ class ConditionEncoder(nn.Module):
     """DP's condition memory `(B,), (B, To, obs_dim) -> (B, 1 + To, n_emb)`.
 
     Tokens [sinusoidal(t), Linear(obs_1..To)] + learned cond pos emb -> dropout -> per-token
-    MLP (n_emb -> 4 n_emb, Mish, -> n_emb) (DP's `n_cond_layers=0` encoder).
+    MLP (n_emb -> 4 n_emb, Mish, -> n_emb) (DP's `n_cond_layers=0` encoder). Every token is
+    encoded on its own, so without dropout the memory is [`time_token(t)`, `obs_tokens(obs)`]:
+    sampling encodes the observations once per policy call, not once per denoising step.
     """
 
     n_emb: int
     n_obs_steps: int
     p_drop_emb: float = 0.0
 
-    @nn.compact
+    def setup(self) -> None:
+        self.cond_obs_emb = dense(self.n_emb)
+        self.cond_pos_emb = self.param(
+            "cond_pos_emb", nn.initializers.normal(INIT_STD), (1 + self.n_obs_steps, self.n_emb)
+        )
+        self.Dropout_0 = nn.Dropout(self.p_drop_emb)  # the compact form's name: same masks
+        self.fc = dense(4 * self.n_emb)
+        self.out = dense(self.n_emb)
+
+    def _mlp(self, x: jax.Array) -> jax.Array:
+        return self.out(jax.nn.mish(self.fc(x)))
+
+    def _time(self, timestep: jax.Array, batch: int, dtype: jnp.dtype) -> jax.Array:
+        t = sinusoidal_embedding(broadcast_timestep(timestep, batch), self.n_emb)[:, None]
+        return t.astype(dtype)  # the network's compute dtype (f32, or bf16), never promoting
+
+    def _check(self, cond: jax.Array) -> None:
+        check_shape("cond", cond, (None, self.n_obs_steps, None), "(batch, n_obs_steps, obs_dim)")
+
+    def obs_tokens(self, cond: jax.Array) -> jax.Array:
+        """`(B, To, obs_dim) -> (B, To, n_emb)`: the memory's observation tokens (no dropout)."""
+        self._check(cond)
+        return self._mlp(self.cond_obs_emb(cond) + self.cond_pos_emb[1:])
+
+    def time_token(self, timestep: jax.Array, batch: int, dtype: jnp.dtype) -> jax.Array:
+        """Scalar or `(B,)` step -> `(B, 1, n_emb)`: the memory's time token (no dropout)."""
+        return self._mlp(self._time(timestep, batch, dtype) + self.cond_pos_emb[:1])
+
     def __call__(
         self, timestep: jax.Array, cond: jax.Array, *, deterministic: bool = True
     ) -> jax.Array:
-        check_shape("cond", cond, (None, self.n_obs_steps, None), "(batch, n_obs_steps, obs_dim)")
-        b = cond.shape[0]
-        obs_tok = dense(self.n_emb, name="cond_obs_emb")(cond)
-        t_tok = sinusoidal_embedding(broadcast_timestep(timestep, b), self.n_emb)[:, None]
-        # in the network's compute dtype (float32, or bf16 at sampling time), never promoting
-        tokens = jnp.concatenate([t_tok.astype(obs_tok.dtype), obs_tok], axis=1)
-        pos = self.param(
-            "cond_pos_emb", nn.initializers.normal(INIT_STD), (1 + self.n_obs_steps, self.n_emb)
-        )
-        x = nn.Dropout(self.p_drop_emb)(tokens + pos, deterministic=deterministic)
-        x = dense(4 * self.n_emb, name="fc")(x)
-        return dense(self.n_emb, name="out")(jax.nn.mish(x))
+        self._check(cond)
+        obs_tok = self.cond_obs_emb(cond)
+        tokens = jnp.concatenate([self._time(timestep, cond.shape[0], obs_tok.dtype), obs_tok],
+                                 axis=1)
+        x = self.Dropout_0(tokens + self.cond_pos_emb, deterministic=deterministic)
+        return self._mlp(x)
 
 
 class ActionStem(nn.Module):
@@ -144,42 +167,90 @@ class TDiffConfig:
         return dataclasses.replace(base, **overrides)
 
 
+ConditionKV = tuple[tuple[jax.Array, jax.Array], ...]
+"""Per decoder layer, the cross-attention's (keys, values) of the observation tokens, each
+`(B, n_obs_steps, heads, n_emb / heads)` (`TransformerForDiffusion.condition_key_values`)."""
+
+
 class TransformerForDiffusion(nn.Module):
-    """`(B, H, A), (B,), (B, To, obs_dim) -> ((B, H, A), WaveletAux((), ()))`: DP-T epsilon net."""
+    """`(B, H, A), (B,), (B, To, obs_dim) -> ((B, H, A), WaveletAux((), ()))`: DP-T epsilon net.
+
+    The observations enter only through the decoder layers' cross-attention keys and values,
+    token by token. `condition_key_values(cond)` computes their part once; passing it as
+    `cond_kv` (with `cond=None`, deterministic) gives the same output while each call encodes
+    only the time token: what a sampler needs, since the observations are fixed over the
+    denoising steps of one policy call (and under `vmap` over envs the step, hence the time
+    token, is shared by all of them).
+    """
 
     config: TDiffConfig
 
-    @nn.compact
+    def setup(self) -> None:
+        cfg = self.config
+        self.cond = ConditionEncoder(cfg.n_emb, cfg.n_obs_steps, cfg.p_drop_emb)
+        self.stem = ActionStem(cfg.n_emb, cfg.horizon, cfg.p_drop_emb)
+        self.layer = [DecoderLayer(cfg.n_emb, cfg.n_head, cfg.p_drop_attn, cfg.gelu)
+                      for _ in range(cfg.n_layer)]  # named layer_0 ... layer_{n-1}
+        self.ln_f = layer_norm()
+        self.head = dense(cfg.action_dim)
+
+    def _check_cond(self, cond: jax.Array, batch: int | None) -> None:
+        cfg = self.config
+        check_shape("cond", cond, (batch, cfg.n_obs_steps, cfg.obs_dim),
+                    "(batch, n_obs_steps, obs_dim)")
+
+    def condition_key_values(self, cond: jax.Array) -> ConditionKV:
+        """`(B, To, obs_dim)` -> every layer's cross-attention keys and values of the
+        observation tokens (the memory's tokens 1..To), for `__call__(..., cond_kv=...)`."""
+        self._check_cond(cond, None)
+        obs = self.cond.obs_tokens(cond)
+        return tuple(layer.memory_key_values(obs) for layer in self.layer)
+
     def __call__(
         self,
         sample: jax.Array,
         timestep: jax.Array,
-        cond: jax.Array,
+        cond: jax.Array | None,
         *,
         deterministic: bool = True,
+        cond_kv: ConditionKV | None = None,
     ) -> tuple[jax.Array, WaveletAux]:
         cfg = self.config
         check_shape("sample", sample, (None, None, cfg.action_dim), "(batch, horizon, action_dim)")
-        check_shape("cond", cond, (sample.shape[0], cfg.n_obs_steps, cfg.obs_dim),
-                    "(batch, n_obs_steps, obs_dim)")
-        memory = ConditionEncoder(cfg.n_emb, cfg.n_obs_steps, cfg.p_drop_emb, name="cond")(
-            timestep, cond, deterministic=deterministic
-        )
-        x = ActionStem(cfg.n_emb, cfg.horizon, cfg.p_drop_emb, name="stem")(
-            sample, deterministic=deterministic
-        )
-        mask, mem_mask = dp_masks(x.shape[1], memory.shape[1], cfg.causal_attn)
-        for i in range(cfg.n_layer):
-            x = DecoderLayer(cfg.n_emb, cfg.n_head, cfg.p_drop_attn, cfg.gelu, name=f"layer_{i}")(
-                x, memory, mask, mem_mask, deterministic=deterministic
-            )
-        out = dense(cfg.action_dim, name="head")(layer_norm("ln_f")(x))
+        b = sample.shape[0]
+        x = self.stem(sample, deterministic=deterministic)
+        n_mem = 1 + cfg.n_obs_steps
+        mask, mem_mask = dp_masks(x.shape[1], n_mem, cfg.causal_attn)
+        if cond_kv is None:
+            if cond is None:
+                raise ValueError("pass cond (B, n_obs_steps, obs_dim) or its cond_kv")
+            self._check_cond(cond, b)
+            memory = self.cond(timestep, cond, deterministic=deterministic)
+            kvs = [None] * cfg.n_layer
+        else:
+            if cond is not None or not deterministic:
+                raise ValueError("cond_kv replaces cond (pass cond=None) and needs "
+                                 "deterministic=True (no embedding dropout)")
+            if len(cond_kv) != cfg.n_layer:
+                raise ValueError(f"cond_kv has {len(cond_kv)} layers, the net {cfg.n_layer}")
+            time_tok = self.cond.time_token(timestep, b, x.dtype)
+            kvs = []
+            for layer, (k_obs, v_obs) in zip(self.layer, cond_kv, strict=True):
+                check_shape("cond_kv keys", k_obs, (b, cfg.n_obs_steps, cfg.n_head, None),
+                            "(batch, n_obs_steps, heads, n_emb / heads)")
+                k_t, v_t = layer.memory_key_values(time_tok)
+                kvs.append((jnp.concatenate([k_t, k_obs], 1), jnp.concatenate([v_t, v_obs], 1)))
+            memory = None
+        for layer, kv in zip(self.layer, kvs, strict=True):
+            x = layer(x, memory, mask, mem_mask, deterministic=deterministic, memory_kv=kv)
+        out = self.head(self.ln_f(x))
         return out, EMPTY_AUX
 
 
 __all__ = [
     "ActionStem",
     "ConditionEncoder",
+    "ConditionKV",
     "TDiffConfig",
     "TransformerForDiffusion",
     "broadcast_timestep",
