@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -179,6 +180,15 @@ def protocol_starts(n: int) -> jax.Array:
     return jnp.asarray(np.stack([P.original_seed_state(PROTOCOL_SEED + i) for i in range(n)]))
 
 
+@functools.cache
+def _batched_reset(env: P.PushT) -> Any:
+    """`env`'s vmapped `reset_to_state`, compiled once per env: every method of a run starts
+    from states of the same shape (eagerly, MJX dispatched op by op: 70 s for 6 starts)."""
+    from wpjax.xla import env_jit
+
+    return env_jit(jax.vmap(env.reset_to_state))
+
+
 def evaluate_method(
     env: P.PushT, policy: Any, params: Any, preset: PushTPreset, *, n_envs: int, key: jax.Array
 ) -> dict[str, Any]:
@@ -188,14 +198,12 @@ def evaluate_method(
     starts.
     """
     from wpjax.evaluate import rollout_seeds
-    from wpjax.xla import env_jit
 
     k_starts, k_policy = jax.random.split(key)
     random_starts = jax.vmap(lambda k: P.sample_initial_state(key=k))(
         jax.random.split(k_starts, n_envs))
     starts = jnp.concatenate([random_starts, protocol_starts(preset.n_protocol)])
-    # compiled: MJX dispatched op by op under a bare vmap took 70 s for 6 starts on a CPU
-    init = env_jit(jax.vmap(env.reset_to_state))(starts)
+    init = _batched_reset(env)(starts)
     rec = rollout_seeds(env, policy, params, n_envs=starts.shape[0], key=k_policy,
                         init_state=init, final_info_keys=("max_coverage",),
                         success_key="success", record_states=preset.n_record,
