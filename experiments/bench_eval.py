@@ -36,8 +36,9 @@ from experiments.bench_train import synthetic_dataset
 from experiments.common import (
     benchmark_main,
     numerics_flags,
-    numerics_label,
+    numerics_label_of,
     sampler_arg,
+    sampling_numerics,
     trunk_flag,
 )
 from wpjax import linalg as wlinalg
@@ -100,10 +101,8 @@ def run(args: argparse.Namespace) -> dict:
     rows = []
     params = None
     for sampler, steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, steps, params, args.precision,
-                                   args.trunk, args.dtype, args.gelu,
-                                   full_horizon=args.full_horizon,
-                                   condition_cache=not args.no_condition_cache)
+        policy, params = dp_policy(args.quick, sampler, steps, params, trunk=args.trunk,
+                                   **sampling_numerics(args))
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
@@ -124,9 +123,7 @@ def run(args: argparse.Namespace) -> dict:
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": dp_label(args.trunk, args.quick, params),
-            "max_contacts": args.max_contacts, "precision": args.precision, "dtype": args.dtype,
-            "gelu": args.gelu, "full_horizon": args.full_horizon,
-            "condition_cache": not args.no_condition_cache,
+            "max_contacts": args.max_contacts, **sampling_numerics(args),
             # what is in place, not what was asked (an unknown JAX keeps the library calls)
             "linalg": "unrolled" if wlinalg.installed("cuda") else "library", "rows": rows}
 
@@ -134,9 +131,7 @@ def run(args: argparse.Namespace) -> dict:
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
     contacts = result.get("max_contacts") or "all"
-    numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"),
-                              result.get("full_horizon", False),
-                              result.get("condition_cache", True))
+    numerics = numerics_label_of(result)
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), "
              f"contact rows {contacts}, env linalg {result.get('linalg', 'library')}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"

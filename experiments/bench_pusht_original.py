@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.common import numerics_flags, sampler_arg, trunk_flag
+from experiments.common import numerics_flags, sampler_arg, sampling_numerics, trunk_flag
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
@@ -250,10 +250,8 @@ def run(args: argparse.Namespace) -> dict:
     for sampler, steps in args.dp_samplers:
         from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
-        policy, params = dp_policy(args.dp_quick, sampler, steps, params, args.precision,
-                                   args.trunk, args.dtype, args.gelu,
-                                   full_horizon=args.full_horizon,
-                                   condition_cache=not args.no_condition_cache)
+        policy, params = dp_policy(args.dp_quick, sampler, steps, params, trunk=args.trunk,
+                                   **sampling_numerics(args))
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
         extras = [x for x in (args.precision, args.dtype, args.gelu and f"{args.gelu} GELU",

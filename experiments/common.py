@@ -134,7 +134,24 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "actions up to float rounding)")
 
 
-def numerics_label(precision: str | None, dtype: str | None, gelu: str | None = None,
+NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache")
+
+
+def sampling_numerics(args: argparse.Namespace) -> dict[str, Any]:
+    """`numerics_flags`' values as the keywords of `experiments.bench_eval.dp_policy` and
+    `numerics_label` (`NUMERICS`), which the benchmarks also record in their JSON."""
+    return {"precision": args.precision, "dtype": args.dtype, "gelu": args.gelu,
+            "full_horizon": args.full_horizon, "condition_cache": not args.no_condition_cache}
+
+
+def numerics_label_of(result: dict[str, Any]) -> str:
+    """`numerics_label` of the `NUMERICS` a benchmark's JSON recorded (older files lack some:
+    their defaults apply)."""
+    return numerics_label(**{k: result[k] for k in NUMERICS if k in result})
+
+
+def numerics_label(precision: str | None = None, dtype: str | None = None,
+                   gelu: str | None = None,
                    full_horizon: bool = False, condition_cache: bool = True) -> str:
     """'matmuls default, float32'-style words for a DP network's sampling numerics."""
     label = f"matmuls {precision or 'default'}, {dtype or 'float32'}"

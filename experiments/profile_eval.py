@@ -37,8 +37,9 @@ from experiments.bench_eval import dp_label, dp_policy
 from experiments.common import (
     benchmark_main,
     numerics_flags,
-    numerics_label,
+    numerics_label_of,
     sampler_arg,
+    sampling_numerics,
     trunk_flag,
 )
 from experiments.profiling import (
@@ -99,10 +100,8 @@ def run(args: argparse.Namespace) -> dict:
     env = P.PushT()
     rows, params = [], None
     for sampler, n_steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, n_steps, params, args.precision,
-                                   args.trunk, args.dtype, args.gelu,
-                                   full_horizon=args.full_horizon,
-                                   condition_cache=not args.no_condition_cache)
+        policy, params = dp_policy(args.quick, sampler, n_steps, params, trunk=args.trunk,
+                                   **sampling_numerics(args))
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
@@ -117,18 +116,14 @@ def run(args: argparse.Namespace) -> dict:
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "policy": dp_label(args.trunk, args.quick, params),
-            "precision": args.precision, "dtype": args.dtype, "gelu": args.gelu,
-            "full_horizon": args.full_horizon,
-            "condition_cache": not args.no_condition_cache,
+            **sampling_numerics(args),
             "command_buffers": bool(args.command_buffers), "rows": rows}
 
 
 def to_markdown(result: dict, top: int = 14) -> str:
     """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
     and primitive tables."""
-    numerics = numerics_label(result.get("precision"), result.get("dtype"), result.get("gelu"),
-                              result.get("full_horizon", False),
-                              result.get("condition_cache", True))
+    numerics = numerics_label_of(result)
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics})", ""]
     for r in result["rows"]:
         lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,
