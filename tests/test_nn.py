@@ -269,32 +269,6 @@ def test_attention_matches_numpy():
     np.testing.assert_allclose(got[0], want, atol=1e-5)
 
 
-
-def _dot_count(f, *args) -> int:
-    return str(jax.make_jaxpr(f)(*args)).count("dot_general")
-
-
-def test_self_attention_fuses_its_projections_at_inference_only():
-    n, h = 8, 2
-    mha = MultiHeadAttention(n, h)
-    x = jax.random.normal(KEY, (2, 5, n))
-    mask = causal_mask(5)
-    v = mha.init(KEY, x, x, mask)
-    for dt in (jnp.float32, jnp.bfloat16):
-        vd, xd = jax.tree.map(lambda a, dt=dt: a.astype(dt), v), x.astype(dt)
-        fused = mha.apply(vd, xd, xd, mask)
-        separate = mha.apply(vd, xd, jnp.array(xd, copy=True), mask)  # not `is x_q`
-        assert fused.dtype == dt
-        np.testing.assert_allclose(np.asarray(fused, np.float32),
-                                   np.asarray(separate, np.float32), atol=1e-6, rtol=0)
-    # one (C, 3C) projection instead of three; the attention's two einsums and proj remain
-    assert _dot_count(lambda x: mha.apply(v, x, x, mask), x) == 4
-    assert _dot_count(lambda x: mha.apply(v, x, x + 0, mask), x) == 6
-    # training keeps the three projections (their dropout and gradients as before)
-    drop = {"dropout": jax.random.key(5)}
-    train = lambda x: mha.apply(v, x, x, mask, deterministic=False, rngs=drop)  # noqa: E731
-    assert _dot_count(train, x) == 6
-
 def test_sinusoidal_embedding_formula():
     t = jnp.array([0.0, 3.0, 50.0])
     emb = np.asarray(sinusoidal_embedding(t, 8))

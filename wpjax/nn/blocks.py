@@ -86,10 +86,7 @@ class MultiHeadAttention(nn.Module):
     set to the dtype minimum, so their softmax weight is exactly 0 (masks stay exact).
     `key_values(x_kv)` is the keys and values alone, each `(B, Tk, heads, C / heads)`; passing
     them back as `kv` (with `x_kv=None`) attends to them without projecting again, e.g. to a
-    condition memory that several calls share. Self-attention at inference (`x_kv is x_q`,
-    `deterministic=True`) projects q, k and v as one matmul of the three kernels side by side:
-    the same sums, one read of the input and one launch instead of three (parameters and
-    training are unchanged).
+    condition memory that several calls share.
     """
 
     n_embd: int
@@ -116,19 +113,6 @@ class MultiHeadAttention(nn.Module):
         h, hs = self.n_head, self.n_embd // self.n_head
         return (self.key(x_kv).reshape(b, tk, h, hs), self.value(x_kv).reshape(b, tk, h, hs))
 
-    def _fused_qkv(self, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """`(B, T, C)` -> q, k, v `(B, T, heads, C / heads)` from one `(C, 3C)` matmul."""
-        b, t, _ = x.shape
-        h, hs = self.n_head, self.n_embd // self.n_head
-        ps = [m.variables["params"] for m in (self.query, self.key, self.value)]
-        kernel = jnp.concatenate([p["kernel"] for p in ps], axis=1)
-        bias = jnp.concatenate([p["bias"] for p in ps])
-        # nn.Dense's own arithmetic: inputs and params promoted to one dtype, then x @ W + b
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
-        qkv = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ()))) + bias
-        qkv = qkv.reshape(b, t, 3, h, hs)
-        return qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-
     def __call__(
         self,
         x_q: jax.Array,
@@ -142,11 +126,8 @@ class MultiHeadAttention(nn.Module):
             raise ValueError("pass exactly one of x_kv (to project) and kv (projected)")
         b, tq, _ = x_q.shape
         h, hs = self.n_head, self.n_embd // self.n_head
-        if x_kv is x_q and deterministic and not self.is_initializing():
-            q, k, v = self._fused_qkv(x_q)
-        else:
-            q = self.query(x_q).reshape(b, tq, h, hs)
-            k, v = self.key_values(x_kv) if kv is None else kv
+        q = self.query(x_q).reshape(b, tq, h, hs)
+        k, v = self.key_values(x_kv) if kv is None else kv
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hs)
         if mask is not None:
             logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
