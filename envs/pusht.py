@@ -294,11 +294,13 @@ class PushT(Env):
     ``max_contacts``: contact rows kept in each solve (the deepest, see ``MAX_CONTACTS``), None
     for all 34.
     ``unrolled_linalg``: lower MJX's 5x5 Cholesky factorisations and triangular solves as fused
-    arithmetic instead of LAPACK / cuSOLVER calls (``wpjax.linalg``; process-wide once any
-    PushT asks for it). Same math, last-bit rounding differences. Off by default: on a CPU it
-    makes the stepping faster but the compiles slower, and its GPU effect is not measured yet.
-    A JAX whose lowering table wpjax.linalg does not know keeps the library calls, with a
-    RuntimeWarning.
+    arithmetic instead of LAPACK / cuSOLVER calls (``wpjax.linalg``). Same math, last-bit
+    rounding differences. None (default): on GPUs only, where it made the bare env 1.44x and
+    the eval program with DP-T 1.11x faster (an H200); a CPU keeps LAPACK, since there it makes
+    the stepping faster but the compiles slower. True: on the CPU as well. False: the library
+    calls everywhere. The lowering is process-wide: the PushT constructed last decides for the
+    programs compiled after it. A JAX whose lowering table wpjax.linalg does not know keeps
+    the library calls, with a RuntimeWarning when the lowering was asked for (True).
     """
 
     def __init__(
@@ -309,7 +311,7 @@ class PushT(Env):
         legacy: bool = True,
         solver_iterations: int = 4,
         max_contacts: int | None = MAX_CONTACTS,
-        unrolled_linalg: bool = False,
+        unrolled_linalg: bool | None = None,
     ) -> None:
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -322,7 +324,12 @@ class PushT(Env):
         self.mj_model = mj
         self.model = mjx.put_model(mj)
         self._data0 = mjx.make_data(self.model)
-        if unrolled_linalg and not wlinalg.install_unrolled_lowerings():
+        if unrolled_linalg is not None and not isinstance(unrolled_linalg, bool):
+            raise TypeError(f"unrolled_linalg must be None, True or False, got {unrolled_linalg!r}")
+        wlinalg.restore_lowerings()  # the last PushT decides (see the docstring)
+        if unrolled_linalg is None:
+            wlinalg.install_unrolled_lowerings(wlinalg.GPU_PLATFORMS)
+        elif unrolled_linalg and not wlinalg.install_unrolled_lowerings():
             warnings.warn("unrolled_linalg=True: this JAX's lowering table is not the one "
                           "wpjax.linalg knows; MJX keeps its LAPACK / cuSOLVER calls",
                           RuntimeWarning, stacklevel=2)

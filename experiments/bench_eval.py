@@ -19,8 +19,9 @@ DP-T runs its network on the 9 tokens its executed actions depend on (of 16;
 the observations' part of its condition memory once per policy call
 (`DiffusionConfig.inference_cache_condition`); `--no-condition-cache` re-encodes it at every
 denoising step, as the trained network's call does.
-`--unrolled-linalg` lowers MJX's 5x5 factorisations and solves as fused arithmetic instead of
-LAPACK / cuSOLVER calls (`PushT(unrolled_linalg=True)`, `wpjax.linalg`).
+On a GPU the env lowers MJX's 5x5 factorisations and solves as fused arithmetic instead of
+cuSOLVER / cuBLAS calls (`PushT(unrolled_linalg=None)`, `wpjax.linalg`); `--library-linalg`
+keeps the library calls, `--unrolled-linalg` lowers them so on a CPU as well.
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace) -> dict:
             "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, **sampling_numerics(args),
             # what is in place, not what was asked (an unknown JAX keeps the library calls)
-            "linalg": "unrolled" if wlinalg.installed("cuda") else "library", "rows": rows}
+            "linalg": "unrolled" if wlinalg.in_force() else "library", "rows": rows}
 
 
 def to_markdown(result: dict) -> str:
@@ -162,10 +163,15 @@ def parser() -> argparse.ArgumentParser:
                    dest="max_contacts",
                    help=f"contact rows kept in the env's solve, or 'all' (default "
                         f"{P.MAX_CONTACTS}, the env's)")
-    p.add_argument("--unrolled-linalg", action="store_true", dest="unrolled_linalg",
-                   help="lower MJX's 5x5 Cholesky factorisations and triangular solves as "
-                        "fused arithmetic (wpjax.linalg) instead of the LAPACK / cuSOLVER calls "
-                        "JAX makes by default")
+    linalg = p.add_mutually_exclusive_group()
+    linalg.add_argument("--unrolled-linalg", action="store_const", const=True,
+                        dest="unrolled_linalg", default=None,
+                        help="lower MJX's 5x5 Cholesky factorisations and triangular solves as "
+                             "fused arithmetic (wpjax.linalg) on every backend, the CPU "
+                             "included (default: on GPUs only, PushT's default)")
+    linalg.add_argument("--library-linalg", action="store_const", const=False,
+                        dest="unrolled_linalg",
+                        help="keep JAX's LAPACK / cuSOLVER calls for them on every backend")
     p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
     trunk_flag(p, "--trunk")
     numerics_flags(p)

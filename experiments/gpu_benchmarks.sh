@@ -5,7 +5,7 @@
 #   bash experiments/gpu_benchmarks.sh OUT_DIR [PROCESSES]
 #
 # Writes OUT_DIR/{convimpl-s1,convimpl-s3,torch,eval,eval-bf16,eval-bf16-tanh,
-# eval-bf16-tanh-full,eval-bf16-tanh-linalg,eval-bf16-tanh-nocache,prof-eval,orig,origdp,lift,
+# eval-bf16-tanh-full,eval-bf16-tanh-library,eval-bf16-tanh-nocache,prof-eval,orig,origdp,lift,
 # prof,eval-all-contacts,torch-compile,eval-dp-wavelet,origdp-wavelet}/ (Markdown + JSON of
 # each script) and OUT_DIR/log-*.txt.
 # Needs torch, einops and the git-ignored .official/ checkout for the PyTorch side, gym-pusht
@@ -78,21 +78,21 @@ step eval 140 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[@]}" -
 step evalbf 200 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[-1]}" "$big" \
   --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --out "$out/eval-bf16"
 # bf16 with GELU's tanh form (DiffusionConfig.inference_gelu), the fastest DP-T program so far
-step evalgelu 100 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+step evalgelu 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
   --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --out "$out/eval-bf16-tanh"
 # the A/B of sampling DP-T on the 9 tokens its executed actions depend on (the default,
 # DiffusionConfig.inference_truncate) against all 16, as DP (--full-horizon)
-step evalfull 100 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+step evalfull 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
   --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --full-horizon \
   --out "$out/eval-bf16-tanh-full"
-# the A/B of MJX's 5x5 factorisations as fused arithmetic (PushT(unrolled_linalg=True),
-# wpjax.linalg) against the LAPACK / cuSOLVER calls of the default (evalgelu)
-step evallinalg 100 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
-  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --unrolled-linalg \
-  --out "$out/eval-bf16-tanh-linalg"
+# the A/B of MJX's 5x5 factorisations as fused arithmetic (wpjax.linalg, PushT's default on a
+# GPU; evalgelu) against JAX's cuSOLVER / cuBLAS calls (--library-linalg)
+step evallinalg 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --library-linalg \
+  --out "$out/eval-bf16-tanh-library"
 # the A/B of encoding DP-T's observation tokens once per policy call (the default,
 # DiffusionConfig.inference_cache_condition) against at every denoising step
-step evalcache 100 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+step evalcache 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
   --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --no-condition-cache \
   --out "$out/eval-bf16-tanh-nocache"
 # 2b. where the eval program's time goes (policy sampling vs env step; command buffers off)

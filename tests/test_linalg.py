@@ -100,11 +100,34 @@ def test_pusht_installs_it_on_request_and_its_step_then_has_no_library_call():
         state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))  # lowering needs shapes only
         step = _hlo(lambda s: env.step(s, jnp.array([200.0, 300.0])).obs, state)
     finally:
-        if not was_installed:  # later tests run with JAX's own lowering, as PushT() does
+        if not was_installed:  # later tests run with LAPACK, as PushT() does on a CPU
             linalg.restore_lowerings()
         jax.clear_caches()
     assert "custom_call" not in step
 
+
+
+def test_pusht_lowers_them_on_gpus_by_default_and_the_last_env_decides():
+    from envs.pusht import PushT
+
+    was_installed = linalg.installed("cpu")
+    try:
+        PushT()  # default: the GPU platforms only; a CPU keeps LAPACK (compile time)
+        assert all(linalg.installed(p) for p in linalg.GPU_PLATFORMS)
+        assert not linalg.installed("cpu")
+        assert linalg.in_force() == (jax.default_backend() == "gpu")
+        PushT(unrolled_linalg=True)
+        assert all(linalg.installed(p) for p in linalg.PLATFORMS) and linalg.in_force()
+        PushT(unrolled_linalg=False)  # library calls everywhere, whatever came before
+        assert not any(linalg.installed(p) for p in linalg.PLATFORMS)
+        assert not linalg.in_force()
+        with pytest.raises(TypeError, match="unrolled_linalg must be None, True or False"):
+            PushT(unrolled_linalg="gpu")
+    finally:
+        linalg.restore_lowerings()
+        if was_installed:
+            linalg.install_unrolled_lowerings()
+        jax.clear_caches()
 
 def test_pusht_warns_where_the_lowering_cannot_be_installed(monkeypatch):
     from envs.pusht import PushT

@@ -14,8 +14,9 @@ textbook algorithms written out entry by entry (`cholesky_unrolled`,
 `triangular_solve_unrolled`): plain elementwise HLO that XLA fuses. Larger or complex
 matrices keep JAX's own lowering. The math is the same; the float rounding can differ in the
 last bits. A failed factorisation gives NaN from the first non-positive pivot on (the
-libraries' path turns the whole matrix into NaN). `envs.pusht.PushT(unrolled_linalg=True)`
-installs it.
+libraries' path turns the whole matrix into NaN). `envs.pusht.PushT` installs it for the GPU
+platforms by default (`GPU_PLATFORMS`; there it made the bare env 1.44x faster, BENCHMARKS.md)
+and for the CPU as well with `unrolled_linalg=True`.
 
 The registration is process-wide and lasts until `restore_lowerings()`; it changes only
 programs lowered afterwards (`jax.clear_caches()` drops those compiled before). It uses JAX's
@@ -34,6 +35,7 @@ import jax.numpy as jnp
 
 MAX_UNROLLED = 8
 PLATFORMS = ("cpu", "cuda", "rocm")
+GPU_PLATFORMS = ("cuda", "rocm")
 
 _saved: dict[tuple[str, Any], Any] = {}  # (platform, primitive) -> previous table entry
 
@@ -123,6 +125,13 @@ def installed(platform: str = "cpu") -> bool:
     return all((platform, prim) in _saved for prim in _primitives())
 
 
+def in_force() -> bool:
+    """Whether programs lowered now for JAX's default backend get the unrolled forms."""
+    backend = jax.default_backend()
+    platforms = GPU_PLATFORMS if backend == "gpu" else (backend,)
+    return any(installed(p) for p in platforms)
+
+
 def install_unrolled_lowerings(platforms: Sequence[str] = PLATFORMS) -> bool:
     """Lower tiny real Cholesky / triangular solves on `platforms` as unrolled arithmetic.
 
@@ -187,9 +196,11 @@ def unrolled_lowerings(platforms: Sequence[str] = PLATFORMS) -> Iterator[bool]:
 
 
 __all__ = [
+    "GPU_PLATFORMS",
     "MAX_UNROLLED",
     "PLATFORMS",
     "cholesky_unrolled",
+    "in_force",
     "install_unrolled_lowerings",
     "installed",
     "restore_lowerings",
