@@ -296,7 +296,7 @@ class PushT(Env):
     ``unrolled_linalg``: lower MJX's 5x5 Cholesky factorisations and triangular solves as fused
     arithmetic instead of LAPACK / cuSOLVER calls (``wpjax.linalg``). Same math, last-bit
     rounding differences. None (default): on GPUs only, where it made the bare env 1.44x and
-    the eval program with DP-T 1.11x faster (an H200); a CPU keeps LAPACK, since there it makes
+    the eval program with DP-T 1.12x faster (an H200); a CPU keeps LAPACK, since there it makes
     the stepping faster but the compiles slower. True: on the CPU as well. False: the library
     calls everywhere. The lowering is process-wide: the PushT constructed last decides for the
     programs compiled after it. A JAX whose lowering table wpjax.linalg does not know keeps
