@@ -315,6 +315,8 @@ class PushT(Env):
     ) -> None:
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        if unrolled_linalg is not None and not isinstance(unrolled_linalg, bool):
+            raise TypeError(f"unrolled_linalg must be None, True or False, got {unrolled_linalg!r}")
         self.max_steps = int(max_steps)
         self.terminate_on_success = bool(terminate_on_success)
         self.legacy = bool(legacy)
@@ -324,8 +326,6 @@ class PushT(Env):
         self.mj_model = mj
         self.model = mjx.put_model(mj)
         self._data0 = mjx.make_data(self.model)
-        if unrolled_linalg is not None and not isinstance(unrolled_linalg, bool):
-            raise TypeError(f"unrolled_linalg must be None, True or False, got {unrolled_linalg!r}")
         wlinalg.restore_lowerings()  # the last PushT decides (see the docstring)
         if unrolled_linalg is None:
             wlinalg.install_unrolled_lowerings(wlinalg.GPU_PLATFORMS)

@@ -106,7 +106,6 @@ def test_pusht_installs_it_on_request_and_its_step_then_has_no_library_call():
     assert "custom_call" not in step
 
 
-
 def test_pusht_lowers_them_on_gpus_by_default_and_the_last_env_decides():
     from envs.pusht import PushT
 
@@ -129,9 +128,11 @@ def test_pusht_lowers_them_on_gpus_by_default_and_the_last_env_decides():
             linalg.install_unrolled_lowerings()
         jax.clear_caches()
 
+
 def test_pusht_warns_where_the_lowering_cannot_be_installed(monkeypatch):
     from envs.pusht import PushT
 
+    linalg.restore_lowerings()  # an earlier PushT's rules (PushT restores them first)
     monkeypatch.setattr(linalg, "_table", lambda: None)  # a JAX whose table is unknown
     with pytest.warns(RuntimeWarning, match="keeps its LAPACK"):
         PushT(unrolled_linalg=True)
