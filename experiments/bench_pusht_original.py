@@ -43,7 +43,13 @@ from typing import Any
 
 import numpy as np
 
-from experiments.common import numerics_flags, sampler_arg, sampling_numerics, trunk_flag
+from experiments.common import (
+    numerics_flags,
+    sampler_arg,
+    sampling_numerics,
+    sampling_words,
+    trunk_flag,
+)
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
@@ -247,16 +253,16 @@ def run(args: argparse.Namespace) -> dict:
                   f"{row['episodes_per_s']:8.2f} episodes/s ({row['steps_per_s_per_process']:.0f} "
                   f"steps/s per process, success {row['success_rate']:.2f})", flush=True)
     params = None
+    numerics = sampling_numerics(args)
+    extras = [x for x in (args.precision, args.dtype) if x] + sampling_words(
+        numerics["gelu"], numerics["full_horizon"], numerics["condition_cache"])
     for sampler, steps in args.dp_samplers:
         from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, trunk=args.trunk,
-                                   **sampling_numerics(args))
+                                   **numerics)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
-        extras = [x for x in (args.precision, args.dtype, args.gelu and f"{args.gelu} GELU",
-                              args.full_horizon and "all horizon tokens",
-                              args.no_condition_cache and "condition encoded every step") if x]
         if extras:
             label += f" ({', '.join(extras)})"
         for n in args.dp_envs:

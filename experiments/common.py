@@ -150,14 +150,20 @@ def numerics_label_of(result: dict[str, Any]) -> str:
     return numerics_label(**{k: result[k] for k in NUMERICS if k in result})
 
 
+def sampling_words(gelu: str | None = None, full_horizon: bool = False,
+                   condition_cache: bool = True) -> list[str]:
+    """Words for the sampling options that differ from the network as sampled by default
+    (GELU form, sampled tokens, condition encoding); empty when none does."""
+    return [w for w in (gelu and f"{gelu} GELU", full_horizon and "all horizon tokens",
+                        not condition_cache and "condition encoded every step") if w]
+
+
 def numerics_label(precision: str | None = None, dtype: str | None = None,
                    gelu: str | None = None,
                    full_horizon: bool = False, condition_cache: bool = True) -> str:
     """'matmuls default, float32'-style words for a DP network's sampling numerics."""
-    label = f"matmuls {precision or 'default'}, {dtype or 'float32'}"
-    label += f", {gelu} GELU" if gelu else ""
-    label += ", all horizon tokens" if full_horizon else ""
-    return label + ("" if condition_cache else ", condition encoded every step")
+    return ", ".join([f"matmuls {precision or 'default'}", dtype or "float32",
+                      *sampling_words(gelu, full_horizon, condition_cache)])
 
 
 def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:
