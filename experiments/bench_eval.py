@@ -14,8 +14,8 @@ its normaliser). Times are the best of `--repeats` runs of
 the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md). `--precision BF16_BF16_F32` runs
 the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`); `--dtype
 bfloat16` runs the whole network in bf16 at sampling time (`DiffusionConfig.inference_dtype`).
-DP-T runs its network on the 9 tokens its executed actions depend on (of 16;
-`DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP. It encodes
+DP-T and DP-Wavelet run their network on the 9 tokens the executed actions depend on (of 16;
+`DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP. DP-T encodes
 the observations' part of its condition memory once per policy call
 (`DiffusionConfig.inference_cache_condition`); `--no-condition-cache` re-encodes it at every
 denoising step, as the trained network's call does.
@@ -65,8 +65,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     `precision`, `dtype`, `gelu`: the network's matmul algorithm, compute dtype and GELU form
     at sampling time (`DiffusionConfig.inference_precision`, `inference_dtype`,
     `inference_gelu`; None: JAX's default, float32, the trained GELU). `full_horizon`
-    denoises every token (`inference_truncate=False`); by default a causal DP-T runs on the
-    tokens its executed actions depend on. `condition_cache=False` encodes DP-T's whole
+    denoises every token (`inference_truncate=False`); by default a causal trunk runs on the
+    tokens the executed actions depend on. `condition_cache=False` encodes DP-T's whole
     condition memory at every denoising step (`inference_cache_condition=False`).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is

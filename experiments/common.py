@@ -123,8 +123,8 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "changes the policy's numerics")
     p.add_argument(f"{prefix}full-horizon", action="store_true", dest="full_horizon",
                    help="denoise all horizon tokens, as DP (DiffusionConfig.inference_truncate"
-                        "=False); by default a causal DP-T runs its network on the first "
-                        "n_obs_steps - 1 + n_action_steps tokens only, which the executed "
+                        "=False); by default a causal DP-T or DP-Wavelet runs its network on the "
+                        "first n_obs_steps - 1 + n_action_steps tokens only, which the executed "
                         "actions depend on (same actions up to float rounding)")
     p.add_argument(f"{prefix}no-condition-cache", action="store_true", dest="no_condition_cache",
                    help="encode DP-T's whole condition memory at every denoising step, as "

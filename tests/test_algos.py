@@ -286,35 +286,44 @@ def test_inference_gelu_swaps_the_sampling_networks_gelu_only():
     assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.05 * (np.abs(b).max() + 1)
 
 
+@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
-def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler):
-    """Causal DP-T: `act` runs the network on n_obs_steps - 1 + n_action_steps tokens (by
-    default) and returns the full-horizon sampler's actions from the same key, to float
-    rounding (no token depends on a later one: test_nn's causality tests); the other trunks
-    keep every token, and requiring it of them is an error."""
+def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler, trunk):
+    """Causal DP-T and DP-Wavelet: `act` runs the network on n_obs_steps - 1 + n_action_steps
+    tokens (by default) and returns the full-horizon sampler's actions from the same key, to
+    float rounding (no token depends on a later one: test_nn's causality tests); non-causal
+    trunks keep every token, and requiring it of them is an error."""
     ds = tiny_dataset()
-    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["tdiff"], horizon=8, n_obs_steps=2,
+    cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=8, n_obs_steps=2,
                                     n_action_steps=3, num_inference_steps=4, sampler=sampler)
     assert diffusion.sampled_tokens(cfg) == 4
     full_cfg = dataclasses.replace(cfg, inference_truncate=False)
     assert diffusion.sampled_tokens(full_cfg) == 8
     pol, full = diffusion.make_policy(cfg), diffusion.make_policy(full_cfg)
     params = pol.init(jax.random.PRNGKey(0), ds)
+    # no zero biases or unit LayerNorms, so that every path carries signal
+    params = {**params, "net": jax.tree.map(
+        lambda p: p + 0.05 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params["net"])}
     o = jnp.asarray(ds.obs[:2])
     act = lambda p: jax.jit(lambda o: p.act(params, o, key=jax.random.PRNGKey(1)))  # noqa: E731
     a, b = np.asarray(act(pol)(o)), np.asarray(act(full)(o))
     assert a.shape == b.shape == (3, 2) and np.abs(a - b).max() < 1e-5
     np.testing.assert_array_equal(a, np.asarray(act(pol)(o)))  # same key, same numbers
-    # the network's activations in act: (1, 4, C), not (1, 8, C)
+    # the network's activations in act: (1, 4, C) and 4 x 4 attention scores, none of 8 tokens
+    # (DP-Wavelet's causal convolutions pad their (1, 4, C) inputs to (1, 8, C) with zeros)
     hlo = jax.jit(lambda o: pol.act(params, o, key=jax.random.PRNGKey(1))).lower(o).as_text()
-    c = DIFF_TRUNKS["tdiff"].n_emb
-    assert f"tensor<1x4x{c}xf32>" in hlo and f"tensor<1x8x{c}xf32>" not in hlo
-    wavelet = dataclasses.replace(cfg, trunk=DIFF_TRUNKS["wavelet"], horizon=4, n_action_steps=2)
-    assert diffusion.sampled_tokens(wavelet) == 4
-    for trunk in (DIFF_TRUNKS["wavelet"], dataclasses.replace(DIFF_TRUNKS["tdiff"],
-                                                              causal_attn=False)):
-        with pytest.raises(ValueError, match="inference_truncate=True needs a causal DP-T"):
-            dataclasses.replace(wavelet, trunk=trunk, inference_truncate=True)
+    c = DIFF_TRUNKS[trunk].n_emb
+    assert f"tensor<1x4x{c}xf32>" in hlo and "x4x4xf32>" in hlo and "x8x8xf32>" not in hlo
+    if trunk == "tdiff":
+        assert f"tensor<1x8x{c}xf32>" not in hlo
+    full_hlo = jax.jit(lambda o: full.act(params, o, key=jax.random.PRNGKey(1))).lower(o)
+    assert "x8x8xf32>" in full_hlo.as_text()
+    for bad, off in ((dataclasses.replace(DIFF_TRUNKS[trunk], causal_attn=False), "causal_attn"),
+                     (dataclasses.replace(DIFF_TRUNKS["wavelet"], causal=False), "causal")):
+        assert not diffusion.truncation_is_exact(bad)
+        assert diffusion.sampled_tokens(dataclasses.replace(cfg, trunk=bad)) == 8
+        with pytest.raises(ValueError, match=f"needs a causal DP-T or DP-Wavelet.*{off}=False"):
+            dataclasses.replace(cfg, trunk=bad, inference_truncate=True)
 
 
 def _sub_jaxprs(params: dict):

@@ -211,11 +211,30 @@ def test_tdiff_is_causal_in_actions():
     assert _max_past_change(apply, s) <= 1e-6
 
 
-@pytest.mark.parametrize("variant", [{}, {"fuser": "cross", "lifting": "haar"}])
+DP_WAVELET_VARIANTS = {
+    "default": {},
+    "cross_haar": {"fuser": "cross", "lifting": "haar"},
+    "kinds_mlp_identity": {"splitter": "mlp", "converter": "identity"},
+    "kinds_conv_attention": {"splitter": "conv", "converter": "attention"},
+    "db2_exponential": {"lifting": "db2", "dilation_schedule": "exponential"},
+}
+
+
+@pytest.mark.parametrize("variant", list(DP_WAVELET_VARIANTS))
 def test_dpwavelet_is_causal_in_actions(variant):
+    """Every kind of every part of a causal DP-Wavelet (what `diffusion.truncation_is_exact`
+    relies on to sample on fewer tokens)."""
+    variant = DP_WAVELET_VARIANTS[variant]
     cfg = _tiny_dp(**variant)
     apply, s = _diff_trunk(DPWavelet(cfg), cfg)
     assert _max_past_change(apply, s) <= 1e-6
+
+
+@pytest.mark.parametrize("variant", [{"causal": False}, {"causal_attn": False}])
+def test_noncausal_dpwavelet_fails_causality(variant):
+    cfg = _tiny_dp(**variant)
+    apply, s = _diff_trunk(DPWavelet(cfg), cfg)
+    assert _max_past_change(apply, s) > 1e-4
 
 
 @pytest.mark.parametrize("make", [TransformerForDiffusion, DPWavelet])

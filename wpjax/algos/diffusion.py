@@ -8,8 +8,9 @@ MSE), + alpha * L_approx + beta * L_detail for the DP-Wavelet trunk.
 Inference: DDPM (fixed_small variance, clip_sample) or DDIM (eta configurable) over
 `num_inference_steps`, as diffusers' schedulers with `squaredcos_cap_v2` betas, inside
 `lax.scan`; executes predicted indices n_obs_steps-1 .. n_obs_steps-1+n_action_steps-1. With
-a causal DP-T trunk no token depends on a later one, so the network runs on the first
-n_obs_steps-1+n_action_steps tokens only (`inference_truncate`; exact up to float rounding).
+a causal DP-T or DP-Wavelet trunk no token depends on a later one, so the network runs on the
+first n_obs_steps-1+n_action_steps tokens only (`inference_truncate`; exact up to float
+rounding).
 `inference_precision` (e.g. "BF16_BF16_F32") sets the matmul algorithm of the network's
 calls at sampling time only; `inference_dtype="bfloat16"` runs those calls wholly in bf16
 (parameters cast once per policy call, activations bf16, LayerNorm statistics in f32) while
@@ -104,11 +105,12 @@ class DiffusionConfig:
     inference_gelu: str | None = None
     # denoise only the first n_obs_steps - 1 + n_action_steps tokens at sampling time: with a
     # causal DP-T trunk (causal self-attention, DP's memory mask, per-token stem, LayerNorms
-    # and head) no token depends on a later one, so the executed actions are the same (up to
-    # float rounding) while the network runs on 9 of Push-T's 16 tokens. None: on wherever
-    # that holds (a TDiffConfig trunk with causal_attn); True: required (else a ValueError);
-    # False: all `horizon` tokens, as DP. The initial noise keeps its full shape, so the same
-    # key draws the same numbers either way.
+    # and head) or a causal DP-Wavelet trunk (the same, plus causal P/U convolutions, causal
+    # conv and GPT streams, per-token fusers) no token depends on a later one, so the executed
+    # actions are the same (up to float rounding) while the network runs on 9 of Push-T's 16
+    # tokens. None: on wherever that holds (`truncation_is_exact`); True: required (else a
+    # ValueError); False: all `horizon` tokens, as DP. The initial noise keeps its full
+    # shape, so the same key draws the same numbers either way.
     inference_truncate: bool | None = None
     # encode the observations' part of DP-T's condition memory (their tokens and every layer's
     # cross-attention keys and values of them) once per policy call instead of at every
@@ -127,11 +129,12 @@ class DiffusionConfig:
                 )
         if self.inference_truncate and not truncation_is_exact(self.trunk):
             got = type(self.trunk).__name__
-            if isinstance(self.trunk, TDiffConfig):
-                got += " with causal_attn=False"
+            if isinstance(self.trunk, (TDiffConfig, DPWaveletConfig)):
+                off = [f for f in ("causal_attn", "causal") if not getattr(self.trunk, f, True)]
+                got += " with " + ", ".join(f"{f}=False" for f in off)
             raise ValueError(
-                "inference_truncate=True needs a causal DP-T trunk (TDiffConfig with "
-                f"causal_attn=True), got {got}"
+                "inference_truncate=True needs a causal DP-T or DP-Wavelet trunk (TDiffConfig "
+                f"with causal_attn=True, DPWaveletConfig with causal_attn and causal), got {got}"
             )
         if self.inference_cache_condition and not isinstance(self.trunk, TDiffConfig):
             raise ValueError(
@@ -172,9 +175,13 @@ class DiffusionConfig:
 
 
 def truncation_is_exact(trunk: Any) -> bool:
-    """Whether `trunk`'s outputs at a token depend on no later token (causal DP-T), so that
-    sampling may drop the tokens after the last executed action."""
-    return isinstance(trunk, TDiffConfig) and trunk.causal_attn
+    """Whether `trunk`'s outputs at a token depend on no later token, so that sampling may drop
+    the tokens after the last executed action: a DP-T with causal attention, or a DP-Wavelet
+    with causal attention and causal P/U (its other parts are causal or per-token whatever
+    their kind; test_nn's perturbation tests check every kind)."""
+    if isinstance(trunk, TDiffConfig):
+        return trunk.causal_attn
+    return isinstance(trunk, DPWaveletConfig) and trunk.causal_attn and trunk.causal
 
 
 def sampled_tokens(config: DiffusionConfig) -> int:
