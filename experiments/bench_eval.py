@@ -18,7 +18,9 @@ DP-T and DP-Wavelet run their network on the 9 tokens the executed actions depen
 `DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP. DP-T encodes
 the observations' part of its condition memory once per policy call
 (`DiffusionConfig.inference_cache_condition`); `--no-condition-cache` re-encodes it at every
-denoising step, as the trained network's call does.
+denoising step, as the trained network's call does. `--conv-impl conv` runs DP-Wavelet's
+convolutions as `lax.conv_general_dilated` at sampling time (`inference_conv_impl`; default:
+its matmul form, the train step's).
 On a GPU the env lowers MJX's 5x5 factorisations and solves as fused arithmetic instead of
 cuSOLVER / cuBLAS calls (`PushT(unrolled_linalg=None)`, `wpjax.linalg`); `--library-linalg`
 keeps the library calls, `--unrolled-linalg` lowers them so on a CPU as well.
@@ -58,7 +60,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
               precision: str | None = None, trunk: str = "dp-t",
               dtype: str | None = None, gelu: str | None = None,
               full_horizon: bool = False,
-              condition_cache: bool = True) -> tuple[Policy, dict]:
+              condition_cache: bool = True,
+              conv_impl: str | None = None) -> tuple[Policy, dict]:
     """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
     sampling with `sampler`-`steps`.
 
@@ -67,7 +70,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     `inference_gelu`; None: JAX's default, float32, the trained GELU). `full_horizon`
     denoises every token (`inference_truncate=False`); by default a causal trunk runs on the
     tokens the executed actions depend on. `condition_cache=False` encodes DP-T's whole
-    condition memory at every denoising step (`inference_cache_condition=False`).
+    condition memory at every denoising step (`inference_cache_condition=False`). `conv_impl`:
+    the form of DP-Wavelet's convolutions at sampling time (`inference_conv_impl`).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -81,7 +85,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
                               inference_precision=precision, inference_dtype=dtype,
                               inference_gelu=gelu,
                               inference_truncate=False if full_horizon else None,
-                              inference_cache_condition=None if condition_cache else False)
+                              inference_cache_condition=None if condition_cache else False,
+                              inference_conv_impl=conv_impl)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)

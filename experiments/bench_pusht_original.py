@@ -255,7 +255,8 @@ def run(args: argparse.Namespace) -> dict:
     params = None
     numerics = sampling_numerics(args)
     extras = [x for x in (args.precision, args.dtype) if x] + sampling_words(
-        numerics["gelu"], numerics["full_horizon"], numerics["condition_cache"])
+        numerics["gelu"], numerics["full_horizon"], numerics["condition_cache"],
+        numerics["conv_impl"])
     for sampler, steps in args.dp_samplers:
         from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 

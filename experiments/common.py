@@ -102,10 +102,11 @@ def sampler_arg(s: str) -> tuple[str, int]:
 
 
 def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
-    """Add `{prefix}precision`, `{prefix}dtype`, `{prefix}gelu`, `{prefix}full-horizon` and
-    `{prefix}no-condition-cache` (dests `precision`, `dtype`, `gelu`, `full_horizon`,
-    `no_condition_cache`): a DP network's matmul algorithm, compute dtype, GELU form, sampled
-    tokens and condition encoding at sampling time."""
+    """Add `{prefix}precision`, `{prefix}dtype`, `{prefix}gelu`, `{prefix}full-horizon`,
+    `{prefix}no-condition-cache` and `{prefix}conv-impl` (dests `precision`, `dtype`, `gelu`,
+    `full_horizon`, `no_condition_cache`, `conv_impl`): a DP network's matmul algorithm,
+    compute dtype, GELU form, sampled tokens, condition encoding and convolution form at
+    sampling time."""
     p.add_argument(f"{prefix}precision", default=None, dest="precision", metavar="PRESET",
                    help="matmul algorithm of the policy network at sampling time, a "
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
@@ -132,16 +133,23 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "the observations' cross-attention keys and values are computed once "
                         "per policy call and each step encodes only the time token (same "
                         "actions up to float rounding)")
+    p.add_argument(f"{prefix}conv-impl", default=None, dest="conv_impl",
+                   choices=["conv", "matmul"],  # wpjax.lifting.CONV_IMPLS
+                   help="form of DP-Wavelet's convolutions at sampling time: conv (one "
+                        "lax.conv_general_dilated each) or matmul (one matmul of the shifted "
+                        "copies; DiffusionConfig.inference_conv_impl; default: the trunk's own, "
+                        "matmul); same actions up to float rounding")
 
 
-NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache")
+NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache", "conv_impl")
 
 
 def sampling_numerics(args: argparse.Namespace) -> dict[str, Any]:
     """`numerics_flags`' values as the keywords of `experiments.bench_eval.dp_policy` and
     `numerics_label` (`NUMERICS`), which the benchmarks also record in their JSON."""
     return {"precision": args.precision, "dtype": args.dtype, "gelu": args.gelu,
-            "full_horizon": args.full_horizon, "condition_cache": not args.no_condition_cache}
+            "full_horizon": args.full_horizon, "condition_cache": not args.no_condition_cache,
+            "conv_impl": args.conv_impl}
 
 
 def numerics_label_of(result: dict[str, Any]) -> str:
@@ -151,19 +159,20 @@ def numerics_label_of(result: dict[str, Any]) -> str:
 
 
 def sampling_words(gelu: str | None = None, full_horizon: bool = False,
-                   condition_cache: bool = True) -> list[str]:
+                   condition_cache: bool = True, conv_impl: str | None = None) -> list[str]:
     """Words for the sampling options that differ from the network as sampled by default
-    (GELU form, sampled tokens, condition encoding); empty when none does."""
+    (GELU form, sampled tokens, condition encoding, convolution form); empty when none does."""
     return [w for w in (gelu and f"{gelu} GELU", full_horizon and "all horizon tokens",
-                        not condition_cache and "condition encoded every step") if w]
+                        not condition_cache and "condition encoded every step",
+                        conv_impl and f"{conv_impl} convolutions") if w]
 
 
 def numerics_label(precision: str | None = None, dtype: str | None = None,
-                   gelu: str | None = None,
-                   full_horizon: bool = False, condition_cache: bool = True) -> str:
+                   gelu: str | None = None, full_horizon: bool = False,
+                   condition_cache: bool = True, conv_impl: str | None = None) -> str:
     """'matmuls default, float32'-style words for a DP network's sampling numerics."""
     return ", ".join([f"matmuls {precision or 'default'}", dtype or "float32",
-                      *sampling_words(gelu, full_horizon, condition_cache)])
+                      *sampling_words(gelu, full_horizon, condition_cache, conv_impl)])
 
 
 def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:

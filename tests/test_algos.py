@@ -1,6 +1,7 @@
 import dataclasses
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -284,6 +285,26 @@ def test_inference_gelu_swaps_the_sampling_networks_gelu_only():
     assert erf(loss_hlo) == erf(exact_loss_hlo) > 0
     a, b = np.asarray(act(params, o)), np.asarray(e_act(e_params, o))
     assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.05 * (np.abs(b).max() + 1)
+
+
+def test_inference_conv_impl_swaps_the_sampling_networks_convolutions_only():
+    """inference_conv_impl='conv': `act`'s DP-Wavelet convolutions are lax convolutions, the
+    loss keeps the trunk's matmul form, the parameters are the same and so are the actions (to
+    float rounding); a bad value or a trunk without convolutions is an error."""
+    with pytest.raises(ValueError, match="inference_conv_impl must be None or one of"):
+        diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["wavelet"], horizon=4, n_action_steps=2,
+                                  inference_conv_impl="fft")
+    with pytest.raises(ValueError, match="needs a trunk config with a `conv_impl` field"):
+        diffusion.DiffusionConfig(inference_conv_impl="conv")  # DP-T: no convolutions
+    assert DIFF_TRUNKS["wavelet"].conv_impl == "matmul"
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss("wavelet", inference_conv_impl="conv")
+    m_act, m_params, _, m_hlo, m_loss_hlo = _sampling_and_loss("wavelet")
+    convs = lambda hlo: hlo.count("stablehlo.convolution")  # noqa: E731
+    assert convs(act_hlo) > 0 and convs(m_hlo) == 0
+    assert convs(loss_hlo) == convs(m_loss_hlo) == 0
+    chex.assert_trees_all_equal(params, m_params)
+    a, b = np.asarray(act(params, o)), np.asarray(m_act(m_params, o))
+    assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 1e-5 * (np.abs(b).max() + 1)
 
 
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])

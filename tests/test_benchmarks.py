@@ -7,6 +7,7 @@ import pytest
 
 from experiments import bench_eval, bench_lifting, bench_train, common
 from wpjax.algos import diffusion
+from wpjax.lifting import CONV_IMPLS
 
 
 @pytest.mark.parametrize("module", [bench_lifting, bench_train, bench_eval])
@@ -141,6 +142,18 @@ def test_numerics_flags_reach_the_policy():
         assert policy.config.inference_gelu == "tanh"
         assert parser.parse_args([]).gelu is None
     assert common.numerics_label(None, "bfloat16", "tanh") == "matmuls default, bfloat16, tanh GELU"
+    for parser, flag in ((bench_eval.parser(), "--conv-impl"),
+                         (profile_eval.parser(), "--conv-impl"),
+                         (bench_pusht_original.parser(), "--dp-conv-impl")):
+        args = parser.parse_args([flag, "conv"])
+        action = next(a for a in parser._actions if a.dest == "conv_impl")
+        assert sorted(action.choices) == sorted(CONV_IMPLS)
+        policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, trunk="dp-wavelet",
+                                         conv_impl=args.conv_impl)
+        assert policy.config.inference_conv_impl == "conv"
+        assert parser.parse_args([]).conv_impl is None
+    assert (common.numerics_label(None, "bfloat16", conv_impl="conv")
+            == "matmuls default, bfloat16, conv convolutions")
 
 
 def test_bench_eval_trunk_picks_the_policy_in_the_loop():

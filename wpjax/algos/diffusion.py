@@ -19,7 +19,8 @@ GELU's tanh form, which XLA fuses into the matmul before it on a GPU. Training a
 keep float32, JAX's default and the exact GELU. A DP-T trunk's observation tokens enter only
 through its cross-attention keys and values, so sampling computes those once per policy call
 (`inference_cache_condition`; exact up to float rounding) and each denoising step encodes only
-the time token.
+the time token. `inference_conv_impl` picks the form of a DP-Wavelet trunk's convolutions at
+sampling time (same function and parameters).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from wpjax.algos.base import (
     check_obs_history,
     wavelet_aux_losses,
 )
+from wpjax.lifting import CONV_IMPLS
 from wpjax.nn import DPWaveletConfig, TDiffConfig
 from wpjax.nn.blocks import gelu_is_tanh
 
@@ -118,6 +120,13 @@ class DiffusionConfig:
     # all envs share. Same actions up to float rounding. None: on for a TDiffConfig trunk;
     # True: required (else a ValueError); False: the network as trained, every step.
     inference_cache_condition: bool | None = None
+    # the form of a DP-Wavelet trunk's convolutions at sampling time: "conv" (one
+    # `lax.conv_general_dilated` each) or "matmul" (one matmul of the K shifted copies, the
+    # train-step default: `wpjax.lifting.causal_conv1d`). The same function and parameters,
+    # so the same actions up to float rounding. None: the trunk's own `conv_impl`. ("conv"
+    # sampled 1.06-1.36x faster on the 2-core CPU: BENCHMARKS.md, "DP-Wavelet's convolutions
+    # at sampling time"; not measured on a GPU.)
+    inference_conv_impl: str | None = None
 
     def __post_init__(self) -> None:
         if self.inference_gelu is not None:
@@ -126,6 +135,15 @@ class DiffusionConfig:
                 raise ValueError(
                     f"inference_gelu needs a trunk config with a `gelu` field (TDiffConfig), "
                     f"got {type(self.trunk).__name__}"
+                )
+        if self.inference_conv_impl is not None:
+            if self.inference_conv_impl not in CONV_IMPLS:
+                raise ValueError(f"inference_conv_impl must be None or one of {CONV_IMPLS}, "
+                                 f"got {self.inference_conv_impl!r}")
+            if not hasattr(self.trunk, "conv_impl"):
+                raise ValueError(
+                    "inference_conv_impl needs a trunk config with a `conv_impl` field "
+                    f"(DPWaveletConfig), got {type(self.trunk).__name__}"
                 )
         if self.inference_truncate and not truncation_is_exact(self.trunk):
             got = type(self.trunk).__name__
@@ -358,6 +376,8 @@ def make_policy(config: DiffusionConfig) -> Policy:
         cfg = config.trunk
         if sampling and config.inference_gelu is not None:
             cfg = dataclasses.replace(cfg, gelu=config.inference_gelu)
+        if sampling and config.inference_conv_impl is not None:
+            cfg = dataclasses.replace(cfg, conv_impl=config.inference_conv_impl)
         return build_trunk(cfg, action_dim=a_dim, obs_dim=obs_dim, horizon=h, n_obs_steps=to)
 
     def init(key: jax.Array, dataset: wdata.EpisodeDataset) -> dict:
