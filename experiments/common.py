@@ -164,7 +164,7 @@ def sampling_words(gelu: str | None = None, full_horizon: bool = False,
     (GELU form, sampled tokens, condition encoding, convolution form); empty when none does."""
     return [w for w in (gelu and f"{gelu} GELU", full_horizon and "all horizon tokens",
                         not condition_cache and "condition encoded every step",
-                        conv_impl and f"{conv_impl} convolutions") if w]
+                        conv_impl and f"{conv_impl}-form convolutions") if w]
 
 
 def numerics_label(precision: str | None = None, dtype: str | None = None,

@@ -153,7 +153,7 @@ def test_numerics_flags_reach_the_policy():
         assert policy.config.inference_conv_impl == "conv"
         assert parser.parse_args([]).conv_impl is None
     assert (common.numerics_label(None, "bfloat16", conv_impl="conv")
-            == "matmuls default, bfloat16, conv convolutions")
+            == "matmuls default, bfloat16, conv-form convolutions")
 
 
 def test_bench_eval_trunk_picks_the_policy_in_the_loop():
