@@ -211,13 +211,10 @@ def test_tdiff_is_causal_in_actions():
     assert _max_past_change(apply, s) <= 1e-6
 
 
-DP_WAVELET_VARIANTS = {
-    "default": {},
-    "cross_haar": {"fuser": "cross", "lifting": "haar"},
-    "kinds_mlp_identity": {"splitter": "mlp", "converter": "identity"},
-    "kinds_conv_attention": {"splitter": "conv", "converter": "attention"},
-    "db2_exponential": {"lifting": "db2", "dilation_schedule": "exponential"},
-}
+# WaveletNet's variants, plus the cross fuser: DP-Wavelet's default fuser is "mean" (WaveletNet's
+# "cross"), and with memory the cross fuser is its own module (MemoryCrossFuser)
+DP_WAVELET_VARIANTS = {**WAVELET_VARIANTS,
+                       "cross_fuser_haar": {"fuser": "cross", "lifting": "haar"}}
 
 
 @pytest.mark.parametrize("variant", list(DP_WAVELET_VARIANTS))
