@@ -118,7 +118,7 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "policy's numerics")
     p.add_argument(f"{prefix}gelu", default=None, dest="gelu",
                    choices=["erf", "tanh"],  # wpjax.nn.blocks.GELUS
-                   help="GELU form of the DP-T network at sampling time: tanh, the "
+                   help="GELU form of the DP-T or DP-Wavelet network at sampling time: tanh, the "
                         "approximation XLA fuses into the matmul on a GPU "
                         "(DiffusionConfig.inference_gelu; default: the trained erf form); "
                         "changes the policy's numerics")

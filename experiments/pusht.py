@@ -62,7 +62,7 @@ class PushTPreset:
     eval_steps: int = 10
     eval_dtype: str | None = None  # DiffusionConfig.inference_dtype of the evaluation (None: f32)
     # DiffusionConfig.inference_gelu of the evaluation, for the trunks that have a `gelu` field
-    # (DP-T; None: the trained erf form)
+    # (DP-T, DP-Wavelet; None: the trained erf form)
     eval_gelu: str | None = None
     expert_batch: int = 32
     n_record: int = 4
@@ -440,10 +440,10 @@ def parser() -> argparse.ArgumentParser:
                         "float32; bfloat16 samples faster on a GPU and changes the numerics, "
                         "docs/algorithms.md); with --resume only the evaluation reruns")
     p.add_argument("--eval-gelu", choices=list(GELUS), default=None, dest="eval_gelu",
-                   help="GELU form of DP-T's network while evaluating: tanh, the approximation "
-                        "that samples faster on a GPU (DiffusionConfig.inference_gelu; default: "
-                        "the trained erf form; DP-Wavelet keeps its own); with --resume only "
-                        "the evaluation reruns")
+                   help="GELU form of the DP-T and DP-Wavelet networks while evaluating: "
+                        "tanh, the approximation that samples faster on a GPU "
+                        "(DiffusionConfig.inference_gelu; default: the trained erf form); with "
+                        "--resume only the evaluation reruns")
     return p
 
 

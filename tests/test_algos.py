@@ -10,7 +10,7 @@ import pytest
 from wpjax import data
 from wpjax.algos import bet, kmeans, make_policy
 from wpjax.algos.base import focal_loss
-from wpjax.nn import DPWaveletConfig, MinGPTConfig, TDiffConfig, WaveletConfig
+from wpjax.nn import DPWavelet, DPWaveletConfig, MinGPTConfig, TDiffConfig, WaveletConfig
 from wpjax.train import TrainConfig, make_train
 
 # tiny trunks keep compile times (which dominate on CPU) low
@@ -270,16 +270,27 @@ def test_inference_dtype_runs_every_sampling_matmul_in_bf16_only(trunk):
     assert n > 0 and bf16 == 0
 
 
-def test_inference_gelu_swaps_the_sampling_networks_gelu_only():
-    """inference_gelu='tanh': `act`'s decoder layers use GELU's tanh form (no erf left), the
-    loss keeps the exact erf form, and the actions stay next to the exact form's."""
-    with pytest.raises(ValueError, match="gelu"):
+class _TrunkWithoutGelu:
+    """A custom trunk config (anything with `make`) that has no `gelu` field."""
+
+    def make(self, **fields):
+        return DPWavelet(DPWaveletConfig(n_layer=2, n_head=2, n_emb=16, **fields))
+
+
+@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
+def test_inference_gelu_swaps_the_sampling_networks_gelu_only(trunk):
+    """inference_gelu='tanh': `act`'s decoder layers (and DP-Wavelet's fusers) use GELU's tanh
+    form (no erf left), the loss keeps the exact erf form, and the actions stay next to the
+    exact form's; a bad form, or a trunk config without a `gelu` field, is an error."""
+    with pytest.raises(ValueError, match="gelu must be one of"):
         diffusion.DiffusionConfig(inference_gelu="fast")
-    with pytest.raises(ValueError, match="gelu"):
-        diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["wavelet"], horizon=4, n_action_steps=2,
+    with pytest.raises(ValueError, match="gelu must be one of"):
+        DPWaveletConfig(gelu="fast")
+    with pytest.raises(ValueError, match="needs a trunk config with a `gelu` field"):
+        diffusion.DiffusionConfig(trunk=_TrunkWithoutGelu(), horizon=4, n_action_steps=2,
                                   inference_gelu="tanh")
-    act, params, o, act_hlo, loss_hlo = _sampling_and_loss("tdiff", inference_gelu="tanh")
-    e_act, e_params, _, exact_hlo, exact_loss_hlo = _sampling_and_loss("tdiff")
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_gelu="tanh")
+    e_act, e_params, _, exact_hlo, exact_loss_hlo = _sampling_and_loss(trunk)
     erf = lambda hlo: hlo.count("chlo.erf") - hlo.count("chlo.erf_inv")  # noqa: E731 (not the sampler's normal draws)
     assert erf(exact_hlo) > 0 and erf(act_hlo) == 0
     assert erf(loss_hlo) == erf(exact_loss_hlo) > 0

@@ -80,16 +80,15 @@ def test_eval_dtype_flag_reaches_the_evaluated_policy():
     assert exp._sampler_name(exp.tiny()) == "ddim-2"  # float32 keeps the old eval.npz key
 
 
-def test_eval_gelu_flag_reaches_dp_t_only():
+def test_eval_gelu_flag_reaches_both_diffusion_trunks():
     assert exp.parser().parse_args([]).eval_gelu is None
     assert exp.parser().parse_args(["--eval-gelu", "tanh"]).eval_gelu == "tanh"
     preset = dataclasses.replace(exp.tiny(), eval_gelu="tanh")
-    dp_t, dp_w = preset.policy_config("dp_t"), preset.policy_config("dp_wavelet")
-    assert exp._eval_policy(dp_t, preset).config.inference_gelu == "tanh"
-    assert exp._eval_policy(dp_w, preset).config.inference_gelu is None
-    # DP-T's evaluation gets its own eval.npz key; DP-Wavelet's stays (its evaluation is the same)
-    assert exp._sampler_name(preset, dp_t) == "ddim-2 tanh-gelu"
-    assert exp._sampler_name(preset, dp_w) == "ddim-2"
+    for name in ("dp_t", "dp_wavelet"):
+        cfg = preset.policy_config(name)
+        assert exp._eval_policy(cfg, preset).config.inference_gelu == "tanh"
+        assert exp._sampler_name(preset, cfg) == "ddim-2 tanh-gelu"  # its own eval.npz key
+        assert exp._sampler_name(exp.tiny(), cfg) == "ddim-2"
 
 
 def test_protocol_starts_are_the_original_seeds():

@@ -14,13 +14,13 @@ rounding).
 `inference_precision` (e.g. "BF16_BF16_F32") sets the matmul algorithm of the network's
 calls at sampling time only; `inference_dtype="bfloat16"` runs those calls wholly in bf16
 (parameters cast once per policy call, activations bf16, LayerNorm statistics in f32) while
-the sampler's own update stays float32; `inference_gelu="tanh"` samples the DP-T trunk with
-GELU's tanh form, which XLA fuses into the matmul before it on a GPU. Training and the loss
-keep float32, JAX's default and the exact GELU. A DP-T trunk's observation tokens enter only
-through its cross-attention keys and values, so sampling computes those once per policy call
-(`inference_cache_condition`; exact up to float rounding) and each denoising step encodes only
-the time token. `inference_conv_impl` picks the form of a DP-Wavelet trunk's convolutions at
-sampling time (same function and parameters).
+the sampler's own update stays float32; `inference_gelu="tanh"` samples the trunk (DP-T or
+DP-Wavelet) with GELU's tanh form, which XLA fuses into the matmul before it on a GPU.
+Training and the loss keep float32, JAX's default and the exact GELU. A DP-T trunk's
+observation tokens enter only through its cross-attention keys and values, so sampling
+computes those once per policy call (`inference_cache_condition`; exact up to float
+rounding) and each denoising step encodes only the time token. `inference_conv_impl` picks
+the form of a DP-Wavelet trunk's convolutions at sampling time (same function and parameters).
 """
 
 from __future__ import annotations
@@ -100,10 +100,10 @@ class DiffusionConfig:
     # changes the numerics (BENCHMARKS.md, GPU session 5, has the check against float32).
     inference_dtype: str | None = None
     # GELU form of the trunk at sampling time: None keeps the trained one; "tanh" samples with
-    # its approximation (the DP-T trunk's `gelu` field), which XLA fuses into the matmul before
-    # it on a GPU. Same parameters; changes the numerics (1.13x faster DP-T sampling in bf16 at
-    # 16,384 envs on an H100; actions in [-1, 1] moved by at most 0.075 on untrained weights:
-    # BENCHMARKS.md, GPU session 6).
+    # its approximation (the trunk config's `gelu` field: TDiffConfig, DPWaveletConfig), which
+    # XLA fuses into the matmul before it on a GPU. Same parameters; changes the numerics
+    # (1.13x faster DP-T sampling in bf16 at 16,384 envs on an H100; actions in [-1, 1] moved
+    # by at most 0.075 on untrained weights: BENCHMARKS.md, GPU session 6).
     inference_gelu: str | None = None
     # denoise only the first n_obs_steps - 1 + n_action_steps tokens at sampling time: with a
     # causal DP-T trunk (causal self-attention, DP's memory mask, per-token stem, LayerNorms
@@ -133,8 +133,8 @@ class DiffusionConfig:
             gelu_is_tanh(self.inference_gelu)
             if not hasattr(self.trunk, "gelu"):
                 raise ValueError(
-                    f"inference_gelu needs a trunk config with a `gelu` field (TDiffConfig), "
-                    f"got {type(self.trunk).__name__}"
+                    "inference_gelu needs a trunk config with a `gelu` field (TDiffConfig, "
+                    f"DPWaveletConfig), got {type(self.trunk).__name__}"
                 )
         if self.inference_conv_impl is not None:
             if self.inference_conv_impl not in CONV_IMPLS:

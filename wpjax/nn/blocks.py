@@ -138,16 +138,20 @@ class MultiHeadAttention(nn.Module):
 
 
 class MLP(nn.Module):
-    """minGPT feed-forward `(B, T, C) -> (B, T, C)`: Linear(4C) -> GELU -> Linear(C) -> dropout."""
+    """minGPT feed-forward `(B, T, C) -> (B, T, C)`: Linear(4C) -> GELU -> Linear(C) -> dropout.
+
+    `gelu`: torch's exact ``"erf"`` form (its nn.GELU default) or its ``"tanh"`` approximation.
+    """
 
     n_embd: int
     resid_pdrop: float = 0.1
     hidden_mult: int = 4
+    gelu: str = "erf"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
         y = dense(self.hidden_mult * self.n_embd, name="fc")(x)
-        y = nn.gelu(y, approximate=False)  # torch.nn.GELU default is the exact erf form
+        y = nn.gelu(y, approximate=gelu_is_tanh(self.gelu))
         y = dense(self.n_embd, name="out")(y)
         return nn.Dropout(self.resid_pdrop)(y, deterministic=deterministic)
 
@@ -160,6 +164,7 @@ class GPTBlock(nn.Module):
     attn_pdrop: float = 0.1
     resid_pdrop: float = 0.1
     causal: bool = True
+    gelu: str = "erf"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
@@ -169,7 +174,7 @@ class GPTBlock(nn.Module):
         x = x + MultiHeadAttention(
             self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, name="attn"
         )(h, h, mask, deterministic=deterministic)
-        return x + MLP(self.n_embd, self.resid_pdrop, name="mlp")(
+        return x + MLP(self.n_embd, self.resid_pdrop, gelu=self.gelu, name="mlp")(
             layer_norm("ln2")(x), deterministic=deterministic
         )
 
@@ -186,6 +191,7 @@ class CrossAttentionBlock(nn.Module):
     attn_pdrop: float = 0.1
     resid_pdrop: float = 0.1
     causal: bool = True
+    gelu: str = "erf"
 
     @nn.compact
     def __call__(
@@ -209,7 +215,7 @@ class CrossAttentionBlock(nn.Module):
         q = q + MultiHeadAttention(
             self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, name="attn"
         )(layer_norm("ln1")(q), kvn, mask, deterministic=deterministic)
-        return q + MLP(self.n_embd, self.resid_pdrop, name="mlp")(
+        return q + MLP(self.n_embd, self.resid_pdrop, gelu=self.gelu, name="mlp")(
             layer_norm("ln3")(q), deterministic=deterministic
         )
 

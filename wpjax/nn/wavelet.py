@@ -36,6 +36,7 @@ from wpjax.nn.blocks import (
     WaveletAux,
     causal_mask,
     dense,
+    gelu_is_tanh,
     layer_norm,
     lifting_depth,
 )
@@ -194,8 +195,13 @@ class DPWaveletConfig:
     # "matmul": 1.30x faster train step than "conv" for the Push-T config on an H100
     # (BENCHMARKS.md, GPU session 3); the same function and parameters
     conv_impl: ConvImpl = "matmul"
+    # GELU of every feed-forward (decoder layers, fusers): "erf" (torch's exact form, the
+    # official one) or "tanh" (its approximation, fused into the matmul on a GPU;
+    # DiffusionConfig.inference_gelu sets it for sampling only), as TDiffConfig.gelu
+    gelu: str = "erf"
 
     def __post_init__(self) -> None:
+        gelu_is_tanh(self.gelu)
         for name in ("action_dim", "obs_dim", "horizon", "n_obs_steps", "n_layer", "n_head"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -241,6 +247,7 @@ class MemoryCrossFuser(nn.Module):
     n_embd: int
     n_head: int
     pdrop: float
+    gelu: str = "erf"
 
     @nn.compact
     def __call__(
@@ -261,7 +268,8 @@ class MemoryCrossFuser(nn.Module):
         x = x + MultiHeadAttention(self.n_embd, self.n_head, p, p, name="cross_attn")(
             layer_norm("ln2")(x), memory, mem_mask, deterministic=deterministic
         )
-        y = MLP(self.n_embd, p, name="mlp")(layer_norm("ln3")(x), deterministic=deterministic)
+        y = MLP(self.n_embd, p, gelu=self.gelu, name="mlp")(
+            layer_norm("ln3")(x), deterministic=deterministic)
         return x + y
 
 
@@ -279,6 +287,7 @@ class _Stream(nn.Module):
     attn_pdrop: float
     resid_pdrop: float
     conv_impl: str = "conv"
+    gelu: str = "erf"
 
     @nn.compact
     def __call__(self, x, memory=None, mask=None, mem_mask=None, *, deterministic: bool = True):
@@ -292,11 +301,11 @@ class _Stream(nn.Module):
                              pdrop=self.resid_pdrop, conv_impl=self.conv_impl,
                              name="conv")(x, deterministic=deterministic)
         if memory is not None:
-            return DecoderLayer(self.n_embd, self.n_head, self.attn_pdrop, name="decoder")(
-                x, memory, mask, mem_mask, deterministic=deterministic
-            )
+            return DecoderLayer(self.n_embd, self.n_head, self.attn_pdrop, self.gelu,
+                                name="decoder")(x, memory, mask, mem_mask,
+                                                deterministic=deterministic)
         return GPTBlock(self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop,
-                        name="gpt")(x, deterministic=deterministic)
+                        gelu=self.gelu, name="gpt")(x, deterministic=deterministic)
 
 
 class _PU(nn.Module):
@@ -334,6 +343,7 @@ class WaveletCore(nn.Module):
     Without memory it is the BeT WaveletNet body; with memory (DP-Wavelet) attention splitters
     and fusers are DP decoder layers that also cross-attend to the memory under `mem_mask`.
     `mask` is the self-attention mask for the memory case (DP's causal mask or None).
+    `gelu` is the GELU form of every feed-forward in it ("erf", the official, or "tanh").
     """
 
     n_embd: int
@@ -350,6 +360,7 @@ class WaveletCore(nn.Module):
     attn_pdrop: float = 0.1
     resid_pdrop: float = 0.1
     conv_impl: str = "conv"
+    gelu: str = "erf"
 
     def _depth(self, dil: int) -> int:
         if self.lifting_depth is not None:
@@ -371,7 +382,7 @@ class WaveletCore(nn.Module):
         det = deterministic
         stream = dict(n_embd=self.n_embd, n_head=self.n_head, kernel_size=self.kernel_size,
                       attn_pdrop=self.attn_pdrop, resid_pdrop=self.resid_pdrop,
-                      conv_impl=self.conv_impl)
+                      conv_impl=self.conv_impl, gelu=self.gelu)
         if memory is None:
             mask = causal_mask(x.shape[1])  # BeT blocks are always causal
         fixed = None if self.lifting == "learned" else _lifting.fixed_level(self.lifting)
@@ -418,18 +429,18 @@ class WaveletCore(nn.Module):
         return smooth, WaveletAux(details=tuple(details), approx=tuple(approx))
 
     def _fuse(self, lvl, even, odd, memory, mask, mem_mask, det):
-        name = f"fuser_{lvl}"
+        name, gelu = f"fuser_{lvl}", self.gelu
         p_attn, p_res = self.attn_pdrop, self.resid_pdrop
         if memory is None:
             if self.fuser == "cross":
-                return CrossAttentionBlock(self.n_embd, self.n_head, p_attn, p_res, name=name)(
-                    even, odd, mask, deterministic=det)
-            return GPTBlock(self.n_embd, self.n_head, p_attn, p_res, name=name)(
+                return CrossAttentionBlock(self.n_embd, self.n_head, p_attn, p_res, gelu=gelu,
+                                           name=name)(even, odd, mask, deterministic=det)
+            return GPTBlock(self.n_embd, self.n_head, p_attn, p_res, gelu=gelu, name=name)(
                 0.5 * (even + odd), deterministic=det)
         if self.fuser == "cross":
-            return MemoryCrossFuser(self.n_embd, self.n_head, p_attn, name=name)(
+            return MemoryCrossFuser(self.n_embd, self.n_head, p_attn, gelu, name=name)(
                 even, odd, memory, mask, mem_mask, deterministic=det)
-        return DecoderLayer(self.n_embd, self.n_head, p_attn, name=name)(
+        return DecoderLayer(self.n_embd, self.n_head, p_attn, gelu, name=name)(
             0.5 * (even + odd), memory, mask, mem_mask, deterministic=det)
 
 
@@ -492,7 +503,7 @@ class DPWavelet(nn.Module):
         h, aux = WaveletCore(
             cfg.n_emb, cfg.n_head, cfg.dilations(), cfg.horizon, cfg.kernel_size,
             cfg.lifting_depth, cfg.causal, cfg.lifting, cfg.splitter, cfg.converter, cfg.fuser,
-            cfg.p_drop_attn, cfg.p_drop_attn, cfg.conv_impl, name="core",
+            cfg.p_drop_attn, cfg.p_drop_attn, cfg.conv_impl, cfg.gelu, name="core",
         )(x, memory, mask, mem_mask, deterministic=deterministic)
         out = dense(cfg.action_dim, name="head")(layer_norm("ln_f")(h))
         return out, aux
