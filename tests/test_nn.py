@@ -172,6 +172,27 @@ def test_dpwavelet_shapes_levels_and_aux():
     assert aux.approx[0].shape == (2, cfg.horizon, cfg.n_emb)
 
 
+@pytest.mark.parametrize("fuser", ["mean", "cross"])
+def test_dpwavelet_gelu_reaches_every_feed_forward(fuser):
+    """`gelu="tanh"` leaves no erf in DP-Wavelet's program (decoder-layer splitters, and the
+    mean fuser's decoder layers or the cross fuser's MLP), keeps the parameters, and moves
+    the output by the approximation's size only."""
+    s = jax.random.normal(KEY, (2, 8, ACT_DIM))
+    c = jax.random.normal(KEY, (2, 2, OBS_DIM))
+    t = jnp.array([3, 7])
+    out, hlo, params = {}, {}, {}
+    for gelu in ("erf", "tanh"):
+        model = DPWavelet(_tiny_dp(fuser=fuser, gelu=gelu))
+        params[gelu] = model.init(KEY, s, t, c)
+        fn = jax.jit(lambda v, m=model: m.apply(v, s, t, c)[0])
+        out[gelu], hlo[gelu] = fn(params[gelu]), fn.lower(params[gelu]).as_text()
+    assert hlo["erf"].count("chlo.erf") > 0 and hlo["tanh"].count("chlo.erf") == 0
+    assert jax.tree.structure(params["erf"]) == jax.tree.structure(params["tanh"])
+    assert all(jax.tree.leaves(jax.tree.map(jnp.array_equal, params["erf"], params["tanh"])))
+    err = float(jnp.abs(out["erf"] - out["tanh"]).max())
+    assert 0 < err < 1e-2 * float(jnp.abs(out["erf"]).max())
+
+
 # ---------------------------------------------------------------------------------------------
 # Causality (exact: masked attention weights are exactly 0, convs are left-padded)
 
