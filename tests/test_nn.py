@@ -172,11 +172,11 @@ def test_dpwavelet_shapes_levels_and_aux():
     assert aux.approx[0].shape == (2, cfg.horizon, cfg.n_emb)
 
 
-@pytest.mark.parametrize("fuser", ["mean", "cross"])
-def test_dpwavelet_gelu_reaches_every_feed_forward(fuser):
-    """`gelu="tanh"` leaves no erf in DP-Wavelet's program (decoder-layer splitters, and the
-    mean fuser's decoder layers or the cross fuser's MLP), keeps the parameters, and moves
-    the output by the approximation's size only."""
+def test_dpwavelet_gelu_reaches_every_feed_forward():
+    """`gelu="tanh"` leaves no erf in DP-Wavelet's program (its decoder-layer splitters and
+    the cross fuser's MLP; test_algos covers the default mean fuser's decoder layers), keeps
+    the parameters, and moves the output by the approximation's size only."""
+    fuser = "cross"
     s = jax.random.normal(KEY, (2, 8, ACT_DIM))
     c = jax.random.normal(KEY, (2, 2, OBS_DIM))
     t = jnp.array([3, 7])
