@@ -176,13 +176,12 @@ def test_dpwavelet_gelu_reaches_every_feed_forward():
     """`gelu="tanh"` leaves no erf in DP-Wavelet's program (its decoder-layer splitters and
     the cross fuser's MLP; test_algos covers the default mean fuser's decoder layers), keeps
     the parameters, and moves the output by the approximation's size only."""
-    fuser = "cross"
     s = jax.random.normal(KEY, (2, 8, ACT_DIM))
     c = jax.random.normal(KEY, (2, 2, OBS_DIM))
     t = jnp.array([3, 7])
     out, hlo, params = {}, {}, {}
     for gelu in ("erf", "tanh"):
-        model = DPWavelet(_tiny_dp(fuser=fuser, gelu=gelu))
+        model = DPWavelet(_tiny_dp(fuser="cross", gelu=gelu))
         params[gelu] = model.init(KEY, s, t, c)
         fn = jax.jit(lambda v, m=model: m.apply(v, s, t, c)[0])
         out[gelu], hlo[gelu] = fn(params[gelu]), fn.lower(params[gelu]).as_text()
