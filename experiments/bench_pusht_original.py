@@ -254,9 +254,8 @@ def run(args: argparse.Namespace) -> dict:
                   f"steps/s per process, success {row['success_rate']:.2f})", flush=True)
     params = None
     numerics = sampling_numerics(args)
-    extras = [x for x in (args.precision, args.dtype) if x] + sampling_words(
-        numerics["gelu"], numerics["full_horizon"], numerics["condition_cache"],
-        numerics["conv_impl"])
+    extras = [x for x in (numerics["precision"], numerics["dtype"]) if x] + sampling_words(
+        **{k: v for k, v in numerics.items() if k not in ("precision", "dtype")})
     for sampler, steps in args.dp_samplers:
         from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
