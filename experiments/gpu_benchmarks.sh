@@ -141,17 +141,14 @@ step evalwtanh 200 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
 # both, the fastest DP-Wavelet program measured (session 14), at both sizes
 step evalwbest 300 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" "$big" --conv-impl conv --gelu tanh --out "$out/eval-dp-wavelet-best"
-step origdpw 120 python -m experiments.bench_pusht_original --policies --dp-samplers ddim-10 \
-  --dp-trunk dp-wavelet --dp-dtype bfloat16 --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" \
-  --out "$out/origdp-wavelet"
-step origdpwbest 120 python -m experiments.bench_pusht_original --policies \
-  --dp-samplers ddim-10 --dp-trunk dp-wavelet --dp-dtype bfloat16 --dp-conv-impl conv \
-  --dp-gelu tanh --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --out "$out/origdp-wavelet-best"
+OW=(--policies --dp-samplers ddim-10 --dp-trunk dp-wavelet --dp-dtype bfloat16 --dp-envs "$procs"
+    --dp-steps 48 "${dpq[@]}")
+step origdpw 120 python -m experiments.bench_pusht_original "${OW[@]}" --out "$out/origdp-wavelet"
+step origdpwbest 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-conv-impl conv \
+  --dp-gelu tanh --out "$out/origdp-wavelet-best"
 # which of the two made the policy slower at the original's batch of 16 (session 14: 26.5
 # against 14.9 ms per policy call with both)
-step origdpwconv 120 python -m experiments.bench_pusht_original --policies \
-  --dp-samplers ddim-10 --dp-trunk dp-wavelet --dp-dtype bfloat16 --dp-conv-impl conv \
-  --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --out "$out/origdp-wavelet-conv"
-step origdpwtanh 120 python -m experiments.bench_pusht_original --policies \
-  --dp-samplers ddim-10 --dp-trunk dp-wavelet --dp-dtype bfloat16 --dp-gelu tanh \
-  --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --out "$out/origdp-wavelet-tanh"
+step origdpwconv 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-conv-impl conv \
+  --out "$out/origdp-wavelet-conv"
+step origdpwtanh 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-gelu tanh \
+  --out "$out/origdp-wavelet-tanh"
