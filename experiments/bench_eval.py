@@ -61,7 +61,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
               dtype: str | None = None, gelu: str | None = None,
               full_horizon: bool = False,
               condition_cache: bool = True,
-              conv_impl: str | None = None) -> tuple[Policy, dict]:
+              conv_impl: str | None = None,
+              attn_impl: str | None = None) -> tuple[Policy, dict]:
     """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
     sampling with `sampler`-`steps`.
 
@@ -72,6 +73,7 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     tokens the executed actions depend on. `condition_cache=False` encodes DP-T's whole
     condition memory at every denoising step (`inference_cache_condition=False`). `conv_impl`:
     the form of DP-Wavelet's convolutions at sampling time (`inference_conv_impl`).
+    `attn_impl`: the form of the network's attentions at sampling time (`inference_attn_impl`).
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -86,7 +88,8 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
                               inference_gelu=gelu,
                               inference_truncate=False if full_horizon else None,
                               inference_cache_condition=None if condition_cache else False,
-                              inference_conv_impl=conv_impl)
+                              inference_conv_impl=conv_impl,
+                              inference_attn_impl=attn_impl)
     policy = diffusion.make_policy(cfg)
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)

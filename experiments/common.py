@@ -103,10 +103,10 @@ def sampler_arg(s: str) -> tuple[str, int]:
 
 def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
     """Add `{prefix}precision`, `{prefix}dtype`, `{prefix}gelu`, `{prefix}full-horizon`,
-    `{prefix}no-condition-cache` and `{prefix}conv-impl` (dests `precision`, `dtype`, `gelu`,
-    `full_horizon`, `no_condition_cache`, `conv_impl`): a DP network's matmul algorithm,
-    compute dtype, GELU form, sampled tokens, condition encoding and convolution form at
-    sampling time."""
+    `{prefix}no-condition-cache`, `{prefix}conv-impl` and `{prefix}attn-impl` (dests
+    `precision`, `dtype`, `gelu`, `full_horizon`, `no_condition_cache`, `conv_impl`,
+    `attn_impl`): a DP network's matmul algorithm, compute dtype, GELU form, sampled tokens,
+    condition encoding, convolution form and attention form at sampling time."""
     p.add_argument(f"{prefix}precision", default=None, dest="precision", metavar="PRESET",
                    help="matmul algorithm of the policy network at sampling time, a "
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
@@ -139,9 +139,17 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "lax.conv_general_dilated each) or matmul (one matmul of the shifted "
                         "copies; DiffusionConfig.inference_conv_impl; default: the trunk's own, "
                         "matmul); same actions up to float rounding")
+    p.add_argument(f"{prefix}attn-impl", default=None, dest="attn_impl",
+                   choices=["einsum", "reduce"],  # wpjax.nn.blocks.ATTN_IMPLS
+                   help="form of the DP-T or DP-Wavelet network's attentions at sampling time: "
+                        "einsum (batched matmuls over batch and heads) or reduce (fused "
+                        "broadcast products in float32, no transposes; "
+                        "DiffusionConfig.inference_attn_impl; default: the trunk's own, "
+                        "einsum); same actions up to float rounding")
 
 
-NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache", "conv_impl")
+NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache", "conv_impl",
+            "attn_impl")
 
 
 def sampling_numerics(args: argparse.Namespace) -> dict[str, Any]:
@@ -149,7 +157,7 @@ def sampling_numerics(args: argparse.Namespace) -> dict[str, Any]:
     `numerics_label` (`NUMERICS`), which the benchmarks also record in their JSON."""
     return {"precision": args.precision, "dtype": args.dtype, "gelu": args.gelu,
             "full_horizon": args.full_horizon, "condition_cache": not args.no_condition_cache,
-            "conv_impl": args.conv_impl}
+            "conv_impl": args.conv_impl, "attn_impl": args.attn_impl}
 
 
 def numerics_label_of(result: dict[str, Any]) -> str:
@@ -159,20 +167,25 @@ def numerics_label_of(result: dict[str, Any]) -> str:
 
 
 def sampling_words(gelu: str | None = None, full_horizon: bool = False,
-                   condition_cache: bool = True, conv_impl: str | None = None) -> list[str]:
+                   condition_cache: bool = True, conv_impl: str | None = None,
+                   attn_impl: str | None = None) -> list[str]:
     """Words for the sampling options that differ from the network as sampled by default
-    (GELU form, sampled tokens, condition encoding, convolution form); empty when none does."""
+    (GELU form, sampled tokens, condition encoding, convolution and attention forms); empty
+    when none does."""
     return [w for w in (gelu and f"{gelu} GELU", full_horizon and "all horizon tokens",
                         not condition_cache and "condition encoded every step",
-                        conv_impl and f"{conv_impl}-form convolutions") if w]
+                        conv_impl and f"{conv_impl}-form convolutions",
+                        attn_impl and f"{attn_impl}-form attention") if w]
 
 
 def numerics_label(precision: str | None = None, dtype: str | None = None,
                    gelu: str | None = None, full_horizon: bool = False,
-                   condition_cache: bool = True, conv_impl: str | None = None) -> str:
+                   condition_cache: bool = True, conv_impl: str | None = None,
+                   attn_impl: str | None = None) -> str:
     """'matmuls default, float32'-style words for a DP network's sampling numerics."""
     return ", ".join([f"matmuls {precision or 'default'}", dtype or "float32",
-                      *sampling_words(gelu, full_horizon, condition_cache, conv_impl)])
+                      *sampling_words(gelu, full_horizon, condition_cache, conv_impl,
+                                      attn_impl)])
 
 
 def trunk_flag(p: argparse.ArgumentParser, flag: str) -> None:

@@ -319,6 +319,28 @@ def test_inference_conv_impl_swaps_the_sampling_networks_convolutions_only():
 
 
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
+def test_inference_attn_impl_swaps_the_sampling_networks_attentions_only(trunk):
+    """inference_attn_impl='reduce': `act`'s attentions have no batched matmuls left, the
+    loss keeps the einsum form, the parameters are the same and so are the actions (to float
+    rounding); a bad value or a trunk config without an `attn_impl` field is an error."""
+    with pytest.raises(ValueError, match="attn_impl must be one of"):
+        diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], inference_attn_impl="flash")
+    with pytest.raises(ValueError, match="needs a trunk config with an `attn_impl` field"):
+        diffusion.DiffusionConfig(trunk=_TrunkWithoutGelu(), horizon=4, n_action_steps=2,
+                                  inference_attn_impl="reduce")
+    assert DIFF_TRUNKS[trunk].attn_impl == "einsum"
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_attn_impl="reduce")
+    e_act, e_params, _, e_hlo, e_loss_hlo = _sampling_and_loss(trunk)
+    batched = lambda hlo: sum("dot_general" in ln and "batching_dims" in ln  # noqa: E731
+                              for ln in hlo.splitlines())
+    assert batched(e_hlo) > 0 and batched(act_hlo) == 0
+    assert batched(loss_hlo) == batched(e_loss_hlo) > 0
+    chex.assert_trees_all_equal(params, e_params)
+    a, b = np.asarray(act(params, o)), np.asarray(e_act(e_params, o))
+    assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 1e-5 * (np.abs(b).max() + 1)
+
+
+@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
 def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler, trunk):
     """Causal DP-T and DP-Wavelet: `act` runs the network on n_obs_steps - 1 + n_action_steps

@@ -8,6 +8,7 @@ import pytest
 from experiments import bench_eval, bench_lifting, bench_train, common
 from wpjax.algos import diffusion
 from wpjax.lifting import CONV_IMPLS
+from wpjax.nn.blocks import ATTN_IMPLS
 
 
 @pytest.mark.parametrize("module", [bench_lifting, bench_train, bench_eval])
@@ -154,6 +155,19 @@ def test_numerics_flags_reach_the_policy():
         assert parser.parse_args([]).conv_impl is None
     assert (common.numerics_label(None, "bfloat16", conv_impl="conv")
             == "matmuls default, bfloat16, conv-form convolutions")
+    for parser, flag in ((bench_eval.parser(), "--attn-impl"),
+                         (profile_eval.parser(), "--attn-impl"),
+                         (bench_pusht_original.parser(), "--dp-attn-impl")):
+        args = parser.parse_args([flag, "reduce"])
+        action = next(a for a in parser._actions if a.dest == "attn_impl")
+        assert sorted(action.choices) == sorted(ATTN_IMPLS)
+        for trunk in ("dp-t", "dp-wavelet"):
+            policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, trunk=trunk,
+                                             **common.sampling_numerics(args))
+            assert policy.config.inference_attn_impl == "reduce"
+        assert parser.parse_args([]).attn_impl is None
+    assert (common.numerics_label(None, "bfloat16", attn_impl="reduce")
+            == "matmuls default, bfloat16, reduce-form attention")
 
 
 def test_bench_eval_trunk_picks_the_policy_in_the_loop():

@@ -23,7 +23,14 @@ from wpjax.nn import (
     WaveletNet,
     count_params,
 )
-from wpjax.nn.blocks import MultiHeadAttention, causal_mask, lifting_depth, memory_mask
+from wpjax.nn.blocks import (
+    ATTN_IMPLS,
+    MultiHeadAttention,
+    causal_mask,
+    lifting_depth,
+    memory_mask,
+    reduce_attention,
+)
 from wpjax.nn.tdiff import sinusoidal_embedding
 
 KEY = jax.random.key(0)
@@ -280,9 +287,10 @@ def test_masks_exact():
 # Numerics of the parts
 
 
-def test_attention_matches_numpy():
+@pytest.mark.parametrize("impl", ATTN_IMPLS)
+def test_attention_matches_numpy(impl):
     n, h = 8, 2
-    mha = MultiHeadAttention(n, h, 0.0, 0.0)
+    mha = MultiHeadAttention(n, h, 0.0, 0.0, impl)
     xq = jax.random.normal(KEY, (1, 4, n))
     xk = jax.random.normal(jax.random.key(3), (1, 5, n))
     mask = np.tril(np.ones((4, 5), bool), k=1)
@@ -303,6 +311,61 @@ def test_attention_matches_numpy():
         outs.append((w / w.sum(-1, keepdims=True)) @ vv[:, sl])
     want = lin("proj", np.concatenate(outs, -1))
     np.testing.assert_allclose(got[0], want, atol=1e-5)
+
+
+def test_reduce_attention_is_the_einsum_form_with_the_same_dropout():
+    """impl="reduce" computes what "einsum" does (every mask shape the layers pass, dropout
+    masks included), with no dot_general, and bad shapes or an unknown form are errors."""
+    n, h, tq, tk = 16, 4, 5, 3
+    rng = np.random.default_rng(0)
+    xq = jnp.asarray(rng.normal(size=(3, tq, n)), jnp.float32)
+    xk = jnp.asarray(rng.normal(size=(3, tk, n)), jnp.float32)
+    ein, red = (MultiHeadAttention(n, h, 0.3, 0.0, impl) for impl in ATTN_IMPLS)
+    v = ein.init(KEY, xq, xk)
+    for mask in (None, memory_mask(tq, tk), np.ones((3, 1, tq, tk), bool) & (
+            rng.random((3, 1, tq, tk)) < 0.7) | (np.arange(tk) == 0)):
+        np.testing.assert_allclose(red.apply(v, xq, xk, mask), ein.apply(v, xq, xk, mask),
+                                   rtol=1e-5, atol=1e-6)
+        drop = {"deterministic": False, "rngs": {"dropout": jax.random.key(4)}}
+        np.testing.assert_allclose(red.apply(v, xq, xk, mask, **drop),
+                                   ein.apply(v, xq, xk, mask, **drop), rtol=1e-5, atol=1e-6)
+    hlo = jax.jit(lambda v, a, b: red.apply(v, a, b)).lower(v, xq, xk).as_text()
+    assert hlo.count("dot_general") == 4  # the four projections only
+    q = jnp.zeros((2, tq, h, 4))
+    with pytest.raises(ValueError, match=r"v must have shape \(batch=2, k_time, heads=4"):
+        reduce_attention(q, jnp.zeros((2, tk, h, 4)), jnp.zeros((2, tk + 1, h, 4)))
+    with pytest.raises(ValueError, match="attn_impl must be one of"):
+        MultiHeadAttention(n, h, impl="flash").init(KEY, xq, xk)
+    with pytest.raises(ValueError, match="attn_impl must be one of"):
+        TDiffConfig(attn_impl="flash")
+    with pytest.raises(ValueError, match="attn_impl must be one of"):
+        _tiny_dp(attn_impl="flash")
+
+
+@pytest.mark.parametrize("kind", ["wavelet", "dp", "tdiff"])
+def test_attn_impls_give_the_same_network(kind):
+    """attn_impl reaches every attention of a trunk (no attention matmul is left with
+    "reduce") and changes neither its parameters nor its function."""
+    rng = np.random.default_rng(1)
+    if kind == "wavelet":
+        nets = [WaveletNet(_tiny_wavelet(attn_impl=i)) for i in ATTN_IMPLS]
+        args = (jnp.asarray(rng.normal(size=(2, 8, IN_DIM)), jnp.float32),)
+    else:
+        make = {"dp": lambda i: DPWavelet(_tiny_dp(fuser="cross", attn_impl=i)),
+                "tdiff": lambda i: TransformerForDiffusion(TDiffConfig.quick(
+                    action_dim=ACT_DIM, obs_dim=OBS_DIM, attn_impl=i))}[kind]
+        nets = [make(i) for i in ATTN_IMPLS]
+        args = (jnp.asarray(rng.normal(size=(2, 8, ACT_DIM)), jnp.float32), jnp.array([3, 40]),
+                jnp.asarray(rng.normal(size=(2, 2, OBS_DIM)), jnp.float32))
+    params = nets[0].init(KEY, *args)
+    assert jax.tree.structure(params) == jax.tree.structure(nets[1].init(KEY, *args))
+    (a, _), (b, _) = (net.apply(params, *args) for net in nets)
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+    def batched_matmuls(net) -> int:
+        hlo = jax.jit(net.apply).lower(params, *args).as_text()
+        return sum("dot_general" in ln and "batching_dims" in ln for ln in hlo.splitlines())
+
+    assert batched_matmuls(nets[0]) > 0 and batched_matmuls(nets[1]) == 0
 
 
 def test_sinusoidal_embedding_formula():

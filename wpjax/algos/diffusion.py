@@ -20,7 +20,8 @@ Training and the loss keep float32, JAX's default and the exact GELU. A DP-T tru
 observation tokens enter only through its cross-attention keys and values, so sampling
 computes those once per policy call (`inference_cache_condition`; exact up to float
 rounding) and each denoising step encodes only the time token. `inference_conv_impl` picks
-the form of a DP-Wavelet trunk's convolutions at sampling time (same function and parameters).
+the form of a DP-Wavelet trunk's convolutions at sampling time, `inference_attn_impl` that of
+the trunk's attentions (same function and parameters).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from wpjax.algos.base import (
 )
 from wpjax.lifting import CONV_IMPLS
 from wpjax.nn import DPWaveletConfig, TDiffConfig
-from wpjax.nn.blocks import gelu_is_tanh
+from wpjax.nn.blocks import check_attn_impl, gelu_is_tanh
 
 __all__ = [
     "DiffusionConfig",
@@ -127,6 +128,12 @@ class DiffusionConfig:
     # sampled 1.06-1.36x faster on the 2-core CPU: BENCHMARKS.md, "DP-Wavelet's convolutions
     # at sampling time"; not measured on a GPU.)
     inference_conv_impl: str | None = None
+    # how the trunk's attentions (DP-T or DP-Wavelet) form their scores and weighted sums at
+    # sampling time: "einsum" (batched matmuls over batch and heads) or "reduce" (broadcast
+    # products summed in float32 in the projections' layout, no transposes:
+    # `wpjax.nn.blocks.reduce_attention`). The same function and parameters, so the same
+    # actions up to float rounding. None: the trunk's own `attn_impl`.
+    inference_attn_impl: str | None = None
 
     def __post_init__(self) -> None:
         if self.inference_gelu is not None:
@@ -144,6 +151,13 @@ class DiffusionConfig:
                 raise ValueError(
                     "inference_conv_impl needs a trunk config with a `conv_impl` field "
                     f"(DPWaveletConfig), got {type(self.trunk).__name__}"
+                )
+        if self.inference_attn_impl is not None:
+            check_attn_impl(self.inference_attn_impl)
+            if not hasattr(self.trunk, "attn_impl"):
+                raise ValueError(
+                    "inference_attn_impl needs a trunk config with an `attn_impl` field "
+                    f"(TDiffConfig, DPWaveletConfig), got {type(self.trunk).__name__}"
                 )
         if self.inference_truncate and not truncation_is_exact(self.trunk):
             got = type(self.trunk).__name__
@@ -378,6 +392,8 @@ def make_policy(config: DiffusionConfig) -> Policy:
             cfg = dataclasses.replace(cfg, gelu=config.inference_gelu)
         if sampling and config.inference_conv_impl is not None:
             cfg = dataclasses.replace(cfg, conv_impl=config.inference_conv_impl)
+        if sampling and config.inference_attn_impl is not None:
+            cfg = dataclasses.replace(cfg, attn_impl=config.inference_attn_impl)
         return build_trunk(cfg, action_dim=a_dim, obs_dim=obs_dim, horizon=h, n_obs_steps=to)
 
     def init(key: jax.Array, dataset: wdata.EpisodeDataset) -> dict:

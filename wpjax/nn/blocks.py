@@ -9,6 +9,7 @@ ones the official code weight-decays (Linear and Conv1d weights).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -59,6 +60,16 @@ def gelu_is_tanh(gelu: str) -> bool:
     return gelu == "tanh"
 
 
+ATTN_IMPLS = ("einsum", "reduce")
+
+
+def check_attn_impl(impl: str) -> str:
+    """`impl` if it is one of `ATTN_IMPLS`, else a ValueError naming the choices."""
+    if impl not in ATTN_IMPLS:
+        raise ValueError(f"attn_impl must be one of {ATTN_IMPLS}, got {impl!r}")
+    return impl
+
+
 def causal_mask(t: int) -> jax.Array:
     """Boolean `(T, T)` mask, True where query t may attend key s, i.e. s <= t."""
     return jnp.tril(jnp.ones((t, t), dtype=bool))
@@ -87,18 +98,25 @@ class MultiHeadAttention(nn.Module):
     `key_values(x_kv)` is the keys and values alone, each `(B, Tk, heads, C / heads)`; passing
     them back as `kv` (with `x_kv=None`) attends to them without projecting again, e.g. to a
     condition memory that several calls share.
+    `impl` is how the scores and the weighted sum are formed (same function, same
+    parameters, same dropout masks): "einsum", two batched matmuls over (batch, heads), or
+    "reduce", broadcast products summed in float32 in the `(B, T, heads, C / heads)` layout the
+    projections produce, so that no transposes or tiny batched matmuls run (for the few
+    tokens a policy attends over; `reduce_attention`).
     """
 
     n_embd: int
     n_head: int
     attn_pdrop: float = 0.1
     resid_pdrop: float = 0.1
+    impl: str = "einsum"
 
     def setup(self) -> None:
         if self.n_embd % self.n_head != 0:
             raise ValueError(
                 f"n_embd={self.n_embd} must be divisible by n_head={self.n_head}"
             )
+        check_attn_impl(self.impl)
         self.query = dense(self.n_embd)
         self.key = dense(self.n_embd)
         self.value = dense(self.n_embd)
@@ -128,13 +146,58 @@ class MultiHeadAttention(nn.Module):
         h, hs = self.n_head, self.n_embd // self.n_head
         q = self.query(x_q).reshape(b, tq, h, hs)
         k, v = self.key_values(x_kv) if kv is None else kv
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hs)
-        if mask is not None:
-            logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
-        att = jax.nn.softmax(logits, axis=-1)
-        att = self.Dropout_0(att, deterministic=deterministic)
-        y = jnp.einsum("bhqk,bkhd->bqhd", att, v).reshape(b, tq, self.n_embd)
-        return self.Dropout_1(self.proj(y), deterministic=deterministic)
+        if self.impl == "reduce":
+            y = reduce_attention(q, k, v, mask, dropout=lambda a: self.Dropout_0(
+                a, deterministic=deterministic))
+        else:
+            logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hs)
+            if mask is not None:
+                logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
+            att = jax.nn.softmax(logits, axis=-1)
+            att = self.Dropout_0(att, deterministic=deterministic)
+            y = jnp.einsum("bhqk,bkhd->bqhd", att, v)
+        return self.Dropout_1(self.proj(y.reshape(b, tq, self.n_embd)),
+                              deterministic=deterministic)
+
+
+def reduce_attention(
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    mask: jax.Array | None = None,
+    *,
+    dropout: Callable[[jax.Array], jax.Array] | None = None,
+) -> jax.Array:
+    """Softmax attention `(B, Tq, H, D), (B, Tk, H, D), (B, Tk, H, D) -> (B, Tq, H, D)`.
+
+    The scores sum q * k over D and the output sums weights * v over Tk as broadcast
+    products, in float32, in the layout the projections produce: XLA fuses each into one
+    reduction, with no transposes to a (batch, heads) layout and no batched matmuls of a few
+    rows each. `mask` (True = attend) broadcasts to `(B, H, Tq, Tk)`, as in
+    `MultiHeadAttention`; masked scores get float32's minimum, so their weight is exactly 0.
+    `dropout` is applied to the weights in the `(B, H, Tq, Tk)` layout (the same masks as the
+    einsum form draws). Output in q's dtype.
+    """
+    check_rank("q", q, 4, "(batch, q_time, heads, head_dim)")
+    b, tq, h, d = q.shape
+    tk = k.shape[1]
+    for name, a in (("k", k), ("v", v)):
+        if a.shape != (b, tk, h, d):
+            raise ValueError(f"{name} must have shape (batch={b}, k_time, heads={h}, "
+                             f"head_dim={d}) like k {k.shape}, got {a.shape}")
+    f32 = jnp.float32
+    # scores (B, Tq, H, Tk): Tk minor, so the softmax below reduces contiguous rows
+    kt = jnp.swapaxes(k, 1, 2).astype(f32)  # (B, H, Tk, D), read in place by the fusion
+    logits = jnp.sum(q.astype(f32)[:, :, :, None, :] * kt[:, None], axis=-1) / math.sqrt(d)
+    if mask is not None:
+        m = jnp.broadcast_to(jnp.asarray(mask, bool), (b, h, tq, tk))
+        logits = jnp.where(jnp.swapaxes(m, 1, 2), logits, jnp.finfo(f32).min)
+    att = jax.nn.softmax(logits, axis=-1)
+    if dropout is not None:
+        att = jnp.swapaxes(dropout(jnp.swapaxes(att, 1, 2)), 1, 2)
+    vt = jnp.swapaxes(v, 1, 2).astype(f32)  # (B, H, Tk, D)
+    y = jnp.sum(att[..., None] * vt[:, None], axis=3)  # (B, Tq, H, D)
+    return y.astype(q.dtype)
 
 
 class MLP(nn.Module):
@@ -165,6 +228,7 @@ class GPTBlock(nn.Module):
     resid_pdrop: float = 0.1
     causal: bool = True
     gelu: str = "erf"
+    attn_impl: str = "einsum"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
@@ -172,8 +236,8 @@ class GPTBlock(nn.Module):
         mask = causal_mask(x.shape[1]) if self.causal else None
         h = layer_norm("ln1")(x)
         x = x + MultiHeadAttention(
-            self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, name="attn"
-        )(h, h, mask, deterministic=deterministic)
+            self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, self.attn_impl,
+            name="attn")(h, h, mask, deterministic=deterministic)
         return x + MLP(self.n_embd, self.resid_pdrop, gelu=self.gelu, name="mlp")(
             layer_norm("ln2")(x), deterministic=deterministic
         )
@@ -192,6 +256,7 @@ class CrossAttentionBlock(nn.Module):
     resid_pdrop: float = 0.1
     causal: bool = True
     gelu: str = "erf"
+    attn_impl: str = "einsum"
 
     @nn.compact
     def __call__(
@@ -213,8 +278,8 @@ class CrossAttentionBlock(nn.Module):
             mask = causal_mask(q.shape[1])
         kvn = layer_norm("ln2")(kv)
         q = q + MultiHeadAttention(
-            self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, name="attn"
-        )(layer_norm("ln1")(q), kvn, mask, deterministic=deterministic)
+            self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, self.attn_impl,
+            name="attn")(layer_norm("ln1")(q), kvn, mask, deterministic=deterministic)
         return q + MLP(self.n_embd, self.resid_pdrop, gelu=self.gelu, name="mlp")(
             layer_norm("ln3")(q), deterministic=deterministic
         )
@@ -230,19 +295,21 @@ class DecoderLayer(nn.Module):
     `fc` matmul on a GPU (cuBLASLt epilogue) instead of a pass over the 4C-wide activations.
     `memory_key_values(memory)` projects the memory for the cross-attention once; pass the
     result as `memory_kv` (with `memory=None`) to reuse it (the same layer, same numbers).
+    `attn_impl` is both attentions' `MultiHeadAttention.impl`.
     """
 
     n_embd: int
     n_head: int
     pdrop: float = 0.1
     gelu: str = "erf"
+    attn_impl: str = "einsum"
 
     def setup(self) -> None:
-        p = self.pdrop
+        p, impl = self.pdrop, self.attn_impl
         self.ln1 = layer_norm()
-        self.self_attn = MultiHeadAttention(self.n_embd, self.n_head, p, p)
+        self.self_attn = MultiHeadAttention(self.n_embd, self.n_head, p, p, impl)
         self.ln2 = layer_norm()
-        self.cross_attn = MultiHeadAttention(self.n_embd, self.n_head, p, p)
+        self.cross_attn = MultiHeadAttention(self.n_embd, self.n_head, p, p, impl)
         self.ln3 = layer_norm()
         self.fc = dense(4 * self.n_embd)
         self.out = dense(self.n_embd)
@@ -362,6 +429,7 @@ class LiftingStack(nn.Module):
 
 
 __all__ = [
+    "ATTN_IMPLS",
     "EMPTY_AUX",
     "INIT_STD",
     "MLP",
@@ -375,8 +443,10 @@ __all__ = [
     "MultiHeadAttention",
     "WaveletAux",
     "causal_mask",
+    "check_attn_impl",
     "dense",
     "layer_norm",
     "lifting_depth",
     "memory_mask",
+    "reduce_attention",
 ]

@@ -20,6 +20,7 @@ from wpjax.nn.blocks import (
     DecoderLayer,
     WaveletAux,
     causal_mask,
+    check_attn_impl,
     dense,
     gelu_is_tanh,
     layer_norm,
@@ -144,9 +145,14 @@ class TDiffConfig:
     # (its approximation, fused into the matmul on a GPU; DiffusionConfig.inference_gelu sets
     # it for sampling only)
     gelu: str = "erf"
+    # how the decoder layers' attentions form scores and weighted sums (`MultiHeadAttention`):
+    # "einsum" (batched matmuls) or "reduce" (fused broadcast products); the same function
+    # and parameters (DiffusionConfig.inference_attn_impl sets it for sampling only)
+    attn_impl: str = "einsum"
 
     def __post_init__(self) -> None:
         gelu_is_tanh(self.gelu)
+        check_attn_impl(self.attn_impl)
         for name in ("action_dim", "obs_dim", "horizon", "n_obs_steps", "n_layer", "n_head"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -189,7 +195,7 @@ class TransformerForDiffusion(nn.Module):
         cfg = self.config
         self.cond = ConditionEncoder(cfg.n_emb, cfg.n_obs_steps, cfg.p_drop_emb)
         self.stem = ActionStem(cfg.n_emb, cfg.horizon, cfg.p_drop_emb)
-        self.layer = [DecoderLayer(cfg.n_emb, cfg.n_head, cfg.p_drop_attn, cfg.gelu)
+        self.layer = [DecoderLayer(cfg.n_emb, cfg.n_head, cfg.p_drop_attn, cfg.gelu, cfg.attn_impl)
                       for _ in range(cfg.n_layer)]  # named layer_0 ... layer_{n-1}
         self.ln_f = layer_norm()
         self.head = dense(cfg.action_dim)

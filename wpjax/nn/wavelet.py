@@ -35,6 +35,7 @@ from wpjax.nn.blocks import (
     MultiHeadAttention,
     WaveletAux,
     causal_mask,
+    check_attn_impl,
     dense,
     gelu_is_tanh,
     layer_norm,
@@ -83,6 +84,7 @@ def _check_lifting_options(cfg) -> None:
                           ("fuser", _FUSERS)):
         if getattr(cfg, name) not in allowed:
             raise ValueError(f"{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
+    check_attn_impl(cfg.attn_impl)
     if cfg.conv_impl not in _lifting.CONV_IMPLS:
         raise ValueError(f"conv_impl must be one of {_lifting.CONV_IMPLS}, got {cfg.conv_impl!r}")
     if cfg.kernel_size < 2:
@@ -128,6 +130,9 @@ class WaveletConfig:
     # "matmul": 1.32x faster train step than "conv" for the BeT kitchen config on an H200
     # (BENCHMARKS.md, GPU session 2); the same function and parameters
     conv_impl: ConvImpl = "matmul"
+    # how every attention forms scores and weighted sums (`MultiHeadAttention.impl`):
+    # "einsum" or "reduce"; the same function and parameters
+    attn_impl: str = "einsum"
 
     def __post_init__(self) -> None:
         for name in ("out_dim", "block_size", "n_levels", "n_embd", "n_head"):
@@ -199,6 +204,9 @@ class DPWaveletConfig:
     # official one) or "tanh" (its approximation, fused into the matmul on a GPU;
     # DiffusionConfig.inference_gelu sets it for sampling only), as TDiffConfig.gelu
     gelu: str = "erf"
+    # how every attention forms scores and weighted sums, as TDiffConfig.attn_impl
+    # (DiffusionConfig.inference_attn_impl sets it for sampling only)
+    attn_impl: str = "einsum"
 
     def __post_init__(self) -> None:
         gelu_is_tanh(self.gelu)
@@ -248,6 +256,7 @@ class MemoryCrossFuser(nn.Module):
     n_head: int
     pdrop: float
     gelu: str = "erf"
+    attn_impl: str = "einsum"
 
     @nn.compact
     def __call__(
@@ -260,12 +269,12 @@ class MemoryCrossFuser(nn.Module):
         *,
         deterministic: bool = True,
     ) -> jax.Array:
-        p = self.pdrop
+        p, impl = self.pdrop, self.attn_impl
         on = layer_norm("ln_kv")(odd)
-        x = even + MultiHeadAttention(self.n_embd, self.n_head, p, p, name="attn")(
+        x = even + MultiHeadAttention(self.n_embd, self.n_head, p, p, impl, name="attn")(
             layer_norm("ln1")(even), on, mask, deterministic=deterministic
         )
-        x = x + MultiHeadAttention(self.n_embd, self.n_head, p, p, name="cross_attn")(
+        x = x + MultiHeadAttention(self.n_embd, self.n_head, p, p, impl, name="cross_attn")(
             layer_norm("ln2")(x), memory, mem_mask, deterministic=deterministic
         )
         y = MLP(self.n_embd, p, gelu=self.gelu, name="mlp")(
@@ -288,6 +297,7 @@ class _Stream(nn.Module):
     resid_pdrop: float
     conv_impl: str = "conv"
     gelu: str = "erf"
+    attn_impl: str = "einsum"
 
     @nn.compact
     def __call__(self, x, memory=None, mask=None, mem_mask=None, *, deterministic: bool = True):
@@ -302,10 +312,11 @@ class _Stream(nn.Module):
                              name="conv")(x, deterministic=deterministic)
         if memory is not None:
             return DecoderLayer(self.n_embd, self.n_head, self.attn_pdrop, self.gelu,
-                                name="decoder")(x, memory, mask, mem_mask,
-                                                deterministic=deterministic)
+                                self.attn_impl, name="decoder")(x, memory, mask, mem_mask,
+                                                                deterministic=deterministic)
         return GPTBlock(self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop,
-                        gelu=self.gelu, name="gpt")(x, deterministic=deterministic)
+                        gelu=self.gelu, attn_impl=self.attn_impl, name="gpt")(
+            x, deterministic=deterministic)
 
 
 class _PU(nn.Module):
@@ -343,7 +354,8 @@ class WaveletCore(nn.Module):
     Without memory it is the BeT WaveletNet body; with memory (DP-Wavelet) attention splitters
     and fusers are DP decoder layers that also cross-attend to the memory under `mem_mask`.
     `mask` is the self-attention mask for the memory case (DP's causal mask or None).
-    `gelu` is the GELU form of every feed-forward in it ("erf", the official, or "tanh").
+    `gelu` is the GELU form of every feed-forward in it ("erf", the official, or "tanh");
+    `attn_impl` is every attention's `MultiHeadAttention.impl`.
     """
 
     n_embd: int
@@ -361,6 +373,7 @@ class WaveletCore(nn.Module):
     resid_pdrop: float = 0.1
     conv_impl: str = "conv"
     gelu: str = "erf"
+    attn_impl: str = "einsum"
 
     def _depth(self, dil: int) -> int:
         if self.lifting_depth is not None:
@@ -382,7 +395,7 @@ class WaveletCore(nn.Module):
         det = deterministic
         stream = dict(n_embd=self.n_embd, n_head=self.n_head, kernel_size=self.kernel_size,
                       attn_pdrop=self.attn_pdrop, resid_pdrop=self.resid_pdrop,
-                      conv_impl=self.conv_impl, gelu=self.gelu)
+                      conv_impl=self.conv_impl, gelu=self.gelu, attn_impl=self.attn_impl)
         if memory is None:
             mask = causal_mask(x.shape[1])  # BeT blocks are always causal
         fixed = None if self.lifting == "learned" else _lifting.fixed_level(self.lifting)
@@ -429,18 +442,19 @@ class WaveletCore(nn.Module):
         return smooth, WaveletAux(details=tuple(details), approx=tuple(approx))
 
     def _fuse(self, lvl, even, odd, memory, mask, mem_mask, det):
-        name, gelu = f"fuser_{lvl}", self.gelu
+        name, gelu, impl = f"fuser_{lvl}", self.gelu, self.attn_impl
         p_attn, p_res = self.attn_pdrop, self.resid_pdrop
         if memory is None:
             if self.fuser == "cross":
                 return CrossAttentionBlock(self.n_embd, self.n_head, p_attn, p_res, gelu=gelu,
-                                           name=name)(even, odd, mask, deterministic=det)
-            return GPTBlock(self.n_embd, self.n_head, p_attn, p_res, gelu=gelu, name=name)(
-                0.5 * (even + odd), deterministic=det)
+                                           attn_impl=impl, name=name)(
+                    even, odd, mask, deterministic=det)
+            return GPTBlock(self.n_embd, self.n_head, p_attn, p_res, gelu=gelu, attn_impl=impl,
+                            name=name)(0.5 * (even + odd), deterministic=det)
         if self.fuser == "cross":
-            return MemoryCrossFuser(self.n_embd, self.n_head, p_attn, gelu, name=name)(
+            return MemoryCrossFuser(self.n_embd, self.n_head, p_attn, gelu, impl, name=name)(
                 even, odd, memory, mask, mem_mask, deterministic=det)
-        return DecoderLayer(self.n_embd, self.n_head, p_attn, gelu, name=name)(
+        return DecoderLayer(self.n_embd, self.n_head, p_attn, gelu, impl, name=name)(
             0.5 * (even + odd), memory, mask, mem_mask, deterministic=det)
 
 
@@ -469,7 +483,8 @@ class WaveletNet(nn.Module):
         h, aux = WaveletCore(
             cfg.n_embd, cfg.n_head, cfg.dilations(), cfg.block_size, cfg.kernel_size,
             cfg.lifting_depth, cfg.causal, cfg.lifting, cfg.splitter, cfg.converter, cfg.fuser,
-            cfg.attn_pdrop, cfg.resid_pdrop, cfg.conv_impl, name="core",
+            cfg.attn_pdrop, cfg.resid_pdrop, cfg.conv_impl, attn_impl=cfg.attn_impl,
+            name="core",
         )(h, deterministic=deterministic)
         out = dense(cfg.out_dim, use_bias=False, name="head")(layer_norm("ln_f")(h))
         return out, aux
@@ -503,7 +518,8 @@ class DPWavelet(nn.Module):
         h, aux = WaveletCore(
             cfg.n_emb, cfg.n_head, cfg.dilations(), cfg.horizon, cfg.kernel_size,
             cfg.lifting_depth, cfg.causal, cfg.lifting, cfg.splitter, cfg.converter, cfg.fuser,
-            cfg.p_drop_attn, cfg.p_drop_attn, cfg.conv_impl, cfg.gelu, name="core",
+            cfg.p_drop_attn, cfg.p_drop_attn, cfg.conv_impl, cfg.gelu, cfg.attn_impl,
+            name="core",
         )(x, memory, mask, mem_mask, deterministic=deterministic)
         out = dense(cfg.action_dim, name="head")(layer_norm("ln_f")(h))
         return out, aux
