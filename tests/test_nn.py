@@ -332,8 +332,10 @@ def test_reduce_attention_is_the_einsum_form_with_the_same_dropout():
     hlo = jax.jit(lambda v, a, b: red.apply(v, a, b)).lower(v, xq, xk).as_text()
     assert hlo.count("dot_general") == 4  # the four projections only
     q = jnp.zeros((2, tq, h, 4))
-    with pytest.raises(ValueError, match=r"v must have shape \(batch=2, k_time, heads=4"):
+    with pytest.raises(ValueError, match=r"v must have shape \(batch=2, k_time=3, heads=4"):
         reduce_attention(q, jnp.zeros((2, tk, h, 4)), jnp.zeros((2, tk + 1, h, 4)))
+    with pytest.raises(ValueError, match=r"k must have shape \(batch=2, k_time=3, heads=4"):
+        reduce_attention(q, jnp.zeros((2, tk, h, 8)), jnp.zeros((2, tk, h, 4)))
     with pytest.raises(ValueError, match="attn_impl must be one of"):
         MultiHeadAttention(n, h, impl="flash").init(KEY, xq, xk)
     with pytest.raises(ValueError, match="attn_impl must be one of"):

@@ -183,8 +183,8 @@ def reduce_attention(
     tk = k.shape[1]
     for name, a in (("k", k), ("v", v)):
         if a.shape != (b, tk, h, d):
-            raise ValueError(f"{name} must have shape (batch={b}, k_time, heads={h}, "
-                             f"head_dim={d}) like k {k.shape}, got {a.shape}")
+            raise ValueError(f"{name} must have shape (batch={b}, k_time={tk}, heads={h}, "
+                             f"head_dim={d}) to match q {q.shape} and k, got {a.shape}")
     f32 = jnp.float32
     # scores (B, Tq, H, Tk): Tk minor, so the softmax below reduces contiguous rows
     kt = jnp.swapaxes(k, 1, 2).astype(f32)  # (B, H, Tk, D), read in place by the fusion
