@@ -72,6 +72,16 @@ __all__ = [
 INFERENCE_DTYPES = (None, "float32", "bfloat16")
 
 
+# The sampling-time options that replace a field of the trunk config (DiffusionConfig field,
+# trunk config field, the trunk configs that have it): `make_policy` samples with the
+# replaced trunk, and `DiffusionConfig` checks that its trunk has the field.
+_TRUNK_OVERRIDES = (
+    ("inference_gelu", "gelu", "TDiffConfig, DPWaveletConfig"),
+    ("inference_conv_impl", "conv_impl", "DPWaveletConfig"),
+    ("inference_attn_impl", "attn_impl", "TDiffConfig, DPWaveletConfig"),
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class DiffusionConfig:
     """DP hyperparameters; `trunk` is TDiffConfig (DP-T) or DPWaveletConfig (ours)."""
@@ -138,27 +148,16 @@ class DiffusionConfig:
     def __post_init__(self) -> None:
         if self.inference_gelu is not None:
             gelu_is_tanh(self.inference_gelu)
-            if not hasattr(self.trunk, "gelu"):
-                raise ValueError(
-                    "inference_gelu needs a trunk config with a `gelu` field (TDiffConfig, "
-                    f"DPWaveletConfig), got {type(self.trunk).__name__}"
-                )
-        if self.inference_conv_impl is not None:
-            if self.inference_conv_impl not in CONV_IMPLS:
-                raise ValueError(f"inference_conv_impl must be None or one of {CONV_IMPLS}, "
-                                 f"got {self.inference_conv_impl!r}")
-            if not hasattr(self.trunk, "conv_impl"):
-                raise ValueError(
-                    "inference_conv_impl needs a trunk config with a `conv_impl` field "
-                    f"(DPWaveletConfig), got {type(self.trunk).__name__}"
-                )
+        if self.inference_conv_impl is not None and self.inference_conv_impl not in CONV_IMPLS:
+            raise ValueError(f"inference_conv_impl must be None or one of {CONV_IMPLS}, "
+                             f"got {self.inference_conv_impl!r}")
         if self.inference_attn_impl is not None:
             check_attn_impl(self.inference_attn_impl)
-            if not hasattr(self.trunk, "attn_impl"):
-                raise ValueError(
-                    "inference_attn_impl needs a trunk config with an `attn_impl` field "
-                    f"(TDiffConfig, DPWaveletConfig), got {type(self.trunk).__name__}"
-                )
+        for option, field, trunks in _TRUNK_OVERRIDES:
+            if getattr(self, option) is not None and not hasattr(self.trunk, field):
+                article = "an" if field[0] in "aeiou" else "a"
+                raise ValueError(f"{option} needs a trunk config with {article} `{field}` field "
+                                 f"({trunks}), got {type(self.trunk).__name__}")
         if self.inference_truncate and not truncation_is_exact(self.trunk):
             got = type(self.trunk).__name__
             if isinstance(self.trunk, (TDiffConfig, DPWaveletConfig)):
@@ -388,12 +387,10 @@ def make_policy(config: DiffusionConfig) -> Policy:
 
     def trunk_for(obs_dim: int, a_dim: int, sampling: bool = False):
         cfg = config.trunk
-        if sampling and config.inference_gelu is not None:
-            cfg = dataclasses.replace(cfg, gelu=config.inference_gelu)
-        if sampling and config.inference_conv_impl is not None:
-            cfg = dataclasses.replace(cfg, conv_impl=config.inference_conv_impl)
-        if sampling and config.inference_attn_impl is not None:
-            cfg = dataclasses.replace(cfg, attn_impl=config.inference_attn_impl)
+        overrides = {field: getattr(config, option) for option, field, _ in _TRUNK_OVERRIDES
+                     if getattr(config, option) is not None}
+        if sampling and overrides:
+            cfg = dataclasses.replace(cfg, **overrides)
         return build_trunk(cfg, action_dim=a_dim, obs_dim=obs_dim, horizon=h, n_obs_steps=to)
 
     def init(key: jax.Array, dataset: wdata.EpisodeDataset) -> dict:

@@ -147,8 +147,9 @@ class MultiHeadAttention(nn.Module):
         q = self.query(x_q).reshape(b, tq, h, hs)
         k, v = self.key_values(x_kv) if kv is None else kv
         if self.impl == "reduce":
-            y = reduce_attention(q, k, v, mask, dropout=lambda a: self.Dropout_0(
-                a, deterministic=deterministic))
+            drop = None if deterministic else (
+                lambda a: self.Dropout_0(a, deterministic=False))
+            y = reduce_attention(q, k, v, mask, dropout=drop)
         else:
             logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hs)
             if mask is not None:
