@@ -341,16 +341,21 @@ def test_reduce_attention_is_the_einsum_form_with_the_same_dropout():
     with pytest.raises(ValueError, match="attn_impl must be one of"):
         TDiffConfig(attn_impl="flash")
     with pytest.raises(ValueError, match="attn_impl must be one of"):
+        MinGPTConfig(attn_impl="flash")
+    with pytest.raises(ValueError, match="attn_impl must be one of"):
         _tiny_dp(attn_impl="flash")
 
 
-@pytest.mark.parametrize("kind", ["wavelet", "dp", "tdiff"])
+@pytest.mark.parametrize("kind", ["wavelet", "dp", "tdiff", "mingpt"])
 def test_attn_impls_give_the_same_network(kind):
     """attn_impl reaches every attention of a trunk (no attention matmul is left with
     "reduce") and changes neither its parameters nor its function."""
     rng = np.random.default_rng(1)
     if kind == "wavelet":
         nets = [WaveletNet(_tiny_wavelet(attn_impl=i)) for i in ATTN_IMPLS]
+        args = (jnp.asarray(rng.normal(size=(2, 8, IN_DIM)), jnp.float32),)
+    elif kind == "mingpt":
+        nets = [MinGPT(MinGPTConfig.quick(attn_impl=i)) for i in ATTN_IMPLS]
         args = (jnp.asarray(rng.normal(size=(2, 8, IN_DIM)), jnp.float32),)
     else:
         make = {"dp": lambda i: DPWavelet(_tiny_dp(fuser="cross", attn_impl=i)),

@@ -8,7 +8,15 @@ import flax.linen as nn
 import jax
 
 from wpjax.checks import check_rank
-from wpjax.nn.blocks import EMPTY_AUX, INIT_STD, GPTBlock, WaveletAux, dense, layer_norm
+from wpjax.nn.blocks import (
+    EMPTY_AUX,
+    INIT_STD,
+    GPTBlock,
+    WaveletAux,
+    check_attn_impl,
+    dense,
+    layer_norm,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,8 +31,13 @@ class MinGPTConfig:
     embd_pdrop: float = 0.1
     resid_pdrop: float = 0.1
     attn_pdrop: float = 0.1
+    # how the blocks' attentions form scores and weighted sums (`MultiHeadAttention.impl`):
+    # "einsum" (batched matmuls) or "reduce" (fused broadcast products); the same function
+    # and parameters
+    attn_impl: str = "einsum"
 
     def __post_init__(self) -> None:
+        check_attn_impl(self.attn_impl)
         for name in ("out_dim", "block_size", "n_layer", "n_head", "n_embd"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -73,7 +86,7 @@ class MinGPT(nn.Module):
         h = nn.Dropout(cfg.embd_pdrop)(h, deterministic=deterministic)
         for i in range(cfg.n_layer):
             h = GPTBlock(cfg.n_embd, cfg.n_head, cfg.attn_pdrop, cfg.resid_pdrop,
-                         name=f"block_{i}")(h, deterministic=deterministic)
+                         attn_impl=cfg.attn_impl, name=f"block_{i}")(h, deterministic=deterministic)
         out = dense(cfg.out_dim, use_bias=False, name="head")(layer_norm("ln_f")(h))
         return out, EMPTY_AUX
 
