@@ -136,6 +136,22 @@ def test_fit_wall_clock_budget(tmp_path):
     tree_close(full.states.params, r.states.params)
 
 
+def test_fit_without_resume_replaces_an_earlier_run(tmp_path):
+    """resume=False into a run directory with checkpoints starts afresh (it used to fail on
+    saving a step that existed) and leaves no stale checkpoint for a later resume."""
+    pol, ds = linear_policy(), tiny_dataset()
+    train.fit(pol, CFG, ds, seeds=[0], run_dir=tmp_path, progress=False)  # steps 20, 40
+    cfg = dataclasses.replace(CFG, steps=20)
+    again = train.fit(pol, cfg, ds, seeds=[0], run_dir=tmp_path, progress=False, resume=False)
+    assert again.finished and again.step == 20
+    fresh = train.fit(pol, cfg, ds, seeds=[0], run_dir=None, progress=False)
+    tree_close(fresh.states.params, again.states.params)
+    resumed = train.fit(pol, cfg, ds, seeds=[0], run_dir=tmp_path, progress=False)
+    assert resumed.step == 20  # the earlier run's step 40 is gone
+    tree_close(fresh.states.params, resumed.states.params)
+    assert [json.loads(s)["step"] for s in open(tmp_path / "metrics.jsonl")] == [10, 20]
+
+
 def test_resume_seed_mismatch(tmp_path):
     pol, ds = linear_policy(), tiny_dataset()
     train.fit(pol, CFG, ds, seeds=[0], run_dir=tmp_path, progress=False, stop_at=10)

@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -433,7 +434,8 @@ def fit(
 ) -> FitResult:
     """Train `len(seeds)` seeds in one vmapped program; checkpoints/metrics under `run_dir`.
 
-    Resumes from the latest checkpoint in `run_dir` when `resume`. Stops early (checkpointing)
+    Resumes from the latest checkpoint in `run_dir` when `resume`; otherwise starts afresh,
+    deleting the checkpoints and metrics an earlier run left there. Stops early (checkpointing)
     when `max_seconds` of wall clock would be exceeded or at step `stop_at`; call again to go on.
     `progress` shows a tqdm bar (also off when the environment sets WPJAX_NO_TQDM=1, for logs).
     """
@@ -451,6 +453,10 @@ def fit(
         run_dir = os.fspath(run_dir)
         os.makedirs(run_dir, exist_ok=True)
         metrics_path = os.path.join(run_dir, "metrics.jsonl")
+        if not resume:  # a fresh run replaces what an earlier one left, checkpoints included
+            shutil.rmtree(os.path.join(run_dir, "ckpt"), ignore_errors=True)
+            if os.path.exists(metrics_path):
+                os.remove(metrics_path)
         last_mgr, best_mgr = _managers(run_dir, config)
         latest = last_mgr.latest_step()
         if resume and latest is not None:
@@ -461,8 +467,6 @@ def fit(
             step = int(meta["step"])
             best_val = float(meta.get("best_val", math.inf))
             _trim_metrics(metrics_path, step)
-        elif not resume and os.path.exists(metrics_path):
-            os.remove(metrics_path)
         with open(os.path.join(run_dir, "config.json"), "w") as fh:
             json.dump({"train": dataclasses.asdict(config), "policy": policy.name,
                        "policy_config": repr(policy.config), "seeds": list(seeds)}, fh, indent=1)
