@@ -7,9 +7,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
 # Most of the suite's time is XLA compiling small programs for the CPU. LLVM's optimisation
 # level sets how fast the compiled code runs (XLA uses no fast-math at any level), and the
-# tests run little compiled work, so they compile at -O0: the whole suite took 14:16 and
-# 16:01 in two runs against 18:47 at the default (same 2-core machine, 2026-12-15). A level
-# set in XLA_FLAGS by the caller wins.
+# tests run little compiled work, so they compile at -O0: three whole-suite runs took 14:16,
+# 16:01 and 17:46 against 17:31-21:54 at the default (same 2-core machine, 2026-12-14/15;
+# noisy). A level set in XLA_FLAGS by the caller wins.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join(
         filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0"]))
