@@ -140,13 +140,12 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "copies; DiffusionConfig.inference_conv_impl; default: the trunk's own, "
                         "matmul); same actions up to float rounding")
     p.add_argument(f"{prefix}attn-impl", default=None, dest="attn_impl",
-                   choices=["einsum", "reduce", "cudnn"],  # wpjax.nn.blocks.ATTN_IMPLS
+                   choices=["einsum", "reduce"],  # wpjax.nn.blocks.ATTN_IMPLS
                    help="form of the DP-T or DP-Wavelet network's attentions at sampling time: "
-                        "einsum (batched matmuls over batch and heads), reduce (fused "
-                        "broadcast products in float32, no transposes) or cudnn (cuDNN's fused "
-                        "attention kernel; NVIDIA GPU and a bfloat16 dtype only); "
+                        "einsum (batched matmuls over batch and heads) or reduce (fused "
+                        "broadcast products in float32, no transposes; "
                         "DiffusionConfig.inference_attn_impl; default: the trunk's own, "
-                        "einsum; same actions up to float rounding")
+                        "einsum); same actions up to float rounding")
 
 
 NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache", "conv_impl",

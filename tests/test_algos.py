@@ -325,8 +325,6 @@ def test_inference_attn_impl_swaps_the_sampling_networks_attentions_only(trunk):
     rounding); a bad value or a trunk config without an `attn_impl` field is an error."""
     with pytest.raises(ValueError, match="attn_impl must be one of"):
         diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], inference_attn_impl="flash")
-    with pytest.raises(ValueError, match="inference_attn_impl='cudnn' needs inference_dtype"):
-        diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], inference_attn_impl="cudnn")
     with pytest.raises(ValueError, match="needs a trunk config with an `attn_impl` field"):
         diffusion.DiffusionConfig(trunk=_TrunkWithoutGelu(), horizon=4, n_action_steps=2,
                                   inference_attn_impl="reduce")
@@ -340,23 +338,6 @@ def test_inference_attn_impl_swaps_the_sampling_networks_attentions_only(trunk):
     chex.assert_trees_all_equal(params, e_params)
     a, b = np.asarray(act(params, o)), np.asarray(e_act(e_params, o))
     assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 1e-5 * (np.abs(b).max() + 1)
-
-
-@pytest.mark.skipif(jax.default_backend() != "gpu", reason="cuDNN's attention needs a GPU")
-@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
-def test_inference_attn_impl_cudnn_samples_the_bf16_actions_on_a_gpu(trunk):
-    """inference_attn_impl='cudnn' (bf16 sampling): `act` runs cuDNN attention calls and no
-    batched matmul, the loss keeps the einsum form, and the actions stay next to the einsum
-    form's in bf16."""
-    bf16 = {"inference_dtype": "bfloat16"}
-    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_attn_impl="cudnn",
-                                                           **bf16)
-    e_act, e_params, _, e_hlo, _ = _sampling_and_loss(trunk, **bf16)
-    assert "cudnn" in act_hlo and "cudnn" not in e_hlo and "cudnn" not in loss_hlo
-    assert not any("dot_general" in ln and "batching_dims" in ln for ln in act_hlo.splitlines())
-    chex.assert_trees_all_equal(params, e_params)
-    a, b = np.asarray(act(params, o)), np.asarray(e_act(e_params, o))
-    assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.05 * (np.abs(b).max() + 1)
 
 
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])

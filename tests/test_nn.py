@@ -25,10 +25,8 @@ from wpjax.nn import (
 )
 from wpjax.nn.blocks import (
     ATTN_IMPLS,
-    PORTABLE_ATTN_IMPLS,
     MultiHeadAttention,
     causal_mask,
-    cudnn_attention,
     lifting_depth,
     memory_mask,
     reduce_attention,
@@ -289,7 +287,7 @@ def test_masks_exact():
 # Numerics of the parts
 
 
-@pytest.mark.parametrize("impl", PORTABLE_ATTN_IMPLS)
+@pytest.mark.parametrize("impl", ATTN_IMPLS)
 def test_attention_matches_numpy(impl):
     n, h = 8, 2
     mha = MultiHeadAttention(n, h, 0.0, 0.0, impl)
@@ -322,7 +320,7 @@ def test_reduce_attention_is_the_einsum_form_with_the_same_dropout():
     rng = np.random.default_rng(0)
     xq = jnp.asarray(rng.normal(size=(3, tq, n)), jnp.float32)
     xk = jnp.asarray(rng.normal(size=(3, tk, n)), jnp.float32)
-    ein, red = (MultiHeadAttention(n, h, 0.3, 0.0, impl) for impl in PORTABLE_ATTN_IMPLS)
+    ein, red = (MultiHeadAttention(n, h, 0.3, 0.0, impl) for impl in ATTN_IMPLS)
     v = ein.init(KEY, xq, xk)
     for mask in (None, memory_mask(tq, tk), np.ones((3, 1, tq, tk), bool) & (
             rng.random((3, 1, tq, tk)) < 0.7) | (np.arange(tk) == 0)):
@@ -348,59 +346,22 @@ def test_reduce_attention_is_the_einsum_form_with_the_same_dropout():
         _tiny_dp(attn_impl="flash")
 
 
-def test_cudnn_attention_rejects_what_cudnn_cannot_run():
-    """impl="cudnn" is an error, naming the cause, for float32 inputs, for attention dropout
-    in training, and for mismatched k/v; the portable forms are every form but cudnn."""
-    assert set(ATTN_IMPLS) == set(PORTABLE_ATTN_IMPLS) | {"cudnn"}
-    q = jnp.zeros((2, 5, 4, 8), jnp.float32)
-    with pytest.raises(ValueError, match=r"needs q, k, v in one of \('bfloat16', 'float16'\)"):
-        cudnn_attention(q, q, q)
-    with pytest.raises(ValueError, match=r"v must have shape .* and q's dtype bfloat16"):
-        cudnn_attention(q.astype(jnp.bfloat16), q.astype(jnp.bfloat16), q)
-    with pytest.raises(ValueError, match="mask must broadcast"):
-        cudnn_attention(*(q.astype(jnp.bfloat16),) * 3, mask=jnp.ones((1, 1, 1, 5, 5), bool))
-    x = jnp.zeros((2, 5, 32), jnp.bfloat16)
-    v = MultiHeadAttention(32, 4, 0.1, 0.0).init(KEY, x, x)
-    with pytest.raises(ValueError, match="has no attention dropout, but attn_pdrop=0.1"):
-        MultiHeadAttention(32, 4, 0.1, 0.0, "cudnn").apply(
-            v, x, x, deterministic=False, rngs={"dropout": KEY})
-
-
-@pytest.mark.skipif(jax.default_backend() != "gpu", reason="cuDNN's attention needs a GPU")
-def test_cudnn_attention_is_the_einsum_form_on_a_gpu():
-    """impl="cudnn" computes what "einsum" does in bf16 (every mask shape the layers pass),
-    as one cuDNN custom call with no batched matmul left."""
-    n, h, tq, tk = 128, 2, 9, 3  # DP-T's head size, 64, at Push-T's 9 sampled tokens
-    rng = np.random.default_rng(0)
-    xq = jnp.asarray(rng.normal(size=(6, tq, n)), jnp.bfloat16)
-    xk = jnp.asarray(rng.normal(size=(6, tk, n)), jnp.bfloat16)
-    ein, cud = (MultiHeadAttention(n, h, 0.0, 0.0, impl) for impl in ("einsum", "cudnn"))
-    v = jax.tree.map(lambda p: p.astype(jnp.bfloat16), ein.init(KEY, xq, xk))
-    for kv, mask in ((xk, None), (xk, memory_mask(tq, tk)), (xq, causal_mask(tq)),
-                     (xk, np.ones((6, 1, tq, tk), bool) & (rng.random((6, 1, tq, tk)) < 0.7)
-                      | (np.arange(tk) == 0))):
-        got, want = (np.asarray(m.apply(v, xq, kv, mask), np.float32) for m in (cud, ein))
-        np.testing.assert_allclose(got, want, rtol=3e-2, atol=3e-2)
-    hlo = jax.jit(lambda v, a, b: cud.apply(v, a, b)).lower(v, xq, xk).as_text()
-    assert "cudnn" in hlo and "batching_dims" not in hlo
-
-
 @pytest.mark.parametrize("kind", ["wavelet", "dp", "tdiff", "mingpt"])
 def test_attn_impls_give_the_same_network(kind):
     """attn_impl reaches every attention of a trunk (no attention matmul is left with
     "reduce") and changes neither its parameters nor its function."""
     rng = np.random.default_rng(1)
     if kind == "wavelet":
-        nets = [WaveletNet(_tiny_wavelet(attn_impl=i)) for i in PORTABLE_ATTN_IMPLS]
+        nets = [WaveletNet(_tiny_wavelet(attn_impl=i)) for i in ATTN_IMPLS]
         args = (jnp.asarray(rng.normal(size=(2, 8, IN_DIM)), jnp.float32),)
     elif kind == "mingpt":
-        nets = [MinGPT(MinGPTConfig.quick(attn_impl=i)) for i in PORTABLE_ATTN_IMPLS]
+        nets = [MinGPT(MinGPTConfig.quick(attn_impl=i)) for i in ATTN_IMPLS]
         args = (jnp.asarray(rng.normal(size=(2, 8, IN_DIM)), jnp.float32),)
     else:
         make = {"dp": lambda i: DPWavelet(_tiny_dp(fuser="cross", attn_impl=i)),
                 "tdiff": lambda i: TransformerForDiffusion(TDiffConfig.quick(
                     action_dim=ACT_DIM, obs_dim=OBS_DIM, attn_impl=i))}[kind]
-        nets = [make(i) for i in PORTABLE_ATTN_IMPLS]
+        nets = [make(i) for i in ATTN_IMPLS]
         args = (jnp.asarray(rng.normal(size=(2, 8, ACT_DIM)), jnp.float32), jnp.array([3, 40]),
                 jnp.asarray(rng.normal(size=(2, 2, OBS_DIM)), jnp.float32))
     params = nets[0].init(KEY, *args)

@@ -46,7 +46,7 @@ from wpjax.algos.base import (
 )
 from wpjax.lifting import CONV_IMPLS
 from wpjax.nn import DPWaveletConfig, TDiffConfig
-from wpjax.nn.blocks import CUDNN_ATTN_DTYPES, check_attn_impl, gelu_is_tanh
+from wpjax.nn.blocks import check_attn_impl, gelu_is_tanh
 
 __all__ = [
     "DiffusionConfig",
@@ -139,12 +139,10 @@ class DiffusionConfig:
     # at sampling time"; not measured on a GPU.)
     inference_conv_impl: str | None = None
     # how the trunk's attentions (DP-T or DP-Wavelet) form their scores and weighted sums at
-    # sampling time: "einsum" (batched matmuls over batch and heads), "reduce" (broadcast
+    # sampling time: "einsum" (batched matmuls over batch and heads) or "reduce" (broadcast
     # products summed in float32 in the projections' layout, no transposes:
-    # `wpjax.nn.blocks.reduce_attention`) or "cudnn" (cuDNN's fused attention kernel on an
-    # NVIDIA GPU; needs inference_dtype="bfloat16": `wpjax.nn.blocks.cudnn_attention`). The
-    # same function and parameters, so the same actions up to float rounding. None: the
-    # trunk's own `attn_impl`.
+    # `wpjax.nn.blocks.reduce_attention`). The same function and parameters, so the same
+    # actions up to float rounding. None: the trunk's own `attn_impl`.
     inference_attn_impl: str | None = None
 
     def __post_init__(self) -> None:
@@ -155,11 +153,6 @@ class DiffusionConfig:
                              f"got {self.inference_conv_impl!r}")
         if self.inference_attn_impl is not None:
             check_attn_impl(self.inference_attn_impl)
-            if (self.inference_attn_impl == "cudnn"
-                    and self.inference_dtype not in CUDNN_ATTN_DTYPES):
-                raise ValueError(
-                    "inference_attn_impl='cudnn' needs inference_dtype in "
-                    f"{CUDNN_ATTN_DTYPES} (cuDNN's fused attention), got {self.inference_dtype!r}")
         for option, field, trunks in _TRUNK_OVERRIDES:
             if getattr(self, option) is not None and not hasattr(self.trunk, field):
                 article = "an" if field[0] in "aeiou" else "a"

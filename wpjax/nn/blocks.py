@@ -60,10 +60,7 @@ def gelu_is_tanh(gelu: str) -> bool:
     return gelu == "tanh"
 
 
-ATTN_IMPLS = ("einsum", "reduce", "cudnn")
-# the forms that run on any backend ("cudnn" needs an NVIDIA GPU and bf16 or fp16 activations)
-PORTABLE_ATTN_IMPLS = ("einsum", "reduce")
-CUDNN_ATTN_DTYPES = ("bfloat16", "float16")
+ATTN_IMPLS = ("einsum", "reduce")
 
 
 def check_attn_impl(impl: str) -> str:
@@ -105,9 +102,7 @@ class MultiHeadAttention(nn.Module):
     parameters, same dropout masks): "einsum", two batched matmuls over (batch, heads), or
     "reduce", broadcast products summed in float32 in the `(B, T, heads, C / heads)` layout the
     projections produce, so that no transposes or tiny batched matmuls run (for the few
-    tokens a policy attends over; `reduce_attention`), or "cudnn", cuDNN's fused attention
-    kernel (`cudnn_attention`: NVIDIA GPUs, bf16 or fp16, no attention dropout, so for
-    sampling, e.g. with `DiffusionConfig.inference_dtype="bfloat16"`).
+    tokens a policy attends over; `reduce_attention`).
     """
 
     n_embd: int
@@ -155,13 +150,6 @@ class MultiHeadAttention(nn.Module):
             drop = None if deterministic else (
                 lambda a: self.Dropout_0(a, deterministic=False))
             y = reduce_attention(q, k, v, mask, dropout=drop)
-        elif self.impl == "cudnn":
-            if not deterministic and self.attn_pdrop > 0:
-                raise ValueError(
-                    f"attn_impl='cudnn' has no attention dropout, but attn_pdrop="
-                    f"{self.attn_pdrop} and deterministic=False: use it for sampling "
-                    "(deterministic=True) or with attn_pdrop=0")
-            y = cudnn_attention(q, k, v, mask)
         else:
             logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hs)
             if mask is not None:
@@ -211,40 +199,6 @@ def reduce_attention(
     vt = jnp.swapaxes(v, 1, 2).astype(f32)  # (B, H, Tk, D)
     y = jnp.sum(att[..., None] * vt[:, None], axis=3)  # (B, Tq, H, D)
     return y.astype(q.dtype)
-
-
-def cudnn_attention(
-    q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None
-) -> jax.Array:
-    """Softmax attention `(B, Tq, H, D), (B, Tk, H, D), (B, Tk, H, D) -> (B, Tq, H, D)` as one
-    cuDNN fused kernel (`jax.nn.dot_product_attention(implementation="cudnn")`).
-
-    It reads the `(B, T, heads, C / heads)` layout the projections produce, so no transposes,
-    batched matmuls or softmax passes run as kernels of their own. `mask` (True = attend)
-    broadcasts to `(B, H, Tq, Tk)`, as in `MultiHeadAttention`. cuDNN needs an NVIDIA GPU and
-    bfloat16 or float16 inputs; other dtypes are a ValueError here, not an error in lowering.
-    """
-    check_rank("q", q, 4, "(batch, q_time, heads, head_dim)")
-    b, tq, h, d = q.shape
-    tk = k.shape[1]
-    for name, a in (("k", k), ("v", v)):
-        if a.shape != (b, tk, h, d) or a.dtype != q.dtype:
-            raise ValueError(f"{name} must have shape (batch={b}, k_time={tk}, heads={h}, "
-                             f"head_dim={d}) and q's dtype {q.dtype} to match q {q.shape}, "
-                             f"got {a.shape} {a.dtype}")
-    if q.dtype.name not in CUDNN_ATTN_DTYPES:
-        raise ValueError(f"attn_impl='cudnn' needs q, k, v in one of {CUDNN_ATTN_DTYPES} "
-                         f"(cuDNN's fused attention), got {q.dtype}: sample in bf16, e.g. "
-                         "DiffusionConfig(inference_dtype='bfloat16'), or use 'einsum'/'reduce'")
-    if mask is not None:
-        mask = jnp.asarray(mask, bool)
-        if mask.ndim > 4:
-            raise ValueError(f"mask must broadcast to (batch, heads, q_time, k_time), got "
-                             f"{mask.shape}")
-        # full shape: under vmap, JAX's cuDNN batching rule reshapes a batched mask's bias
-        # to (batch, heads, q_time, k_time) and cannot broadcast a heads axis of 1
-        mask = jnp.broadcast_to(mask.reshape((1,) * (4 - mask.ndim) + mask.shape), (b, h, tq, tk))
-    return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="cudnn")
 
 
 class MLP(nn.Module):
@@ -477,10 +431,8 @@ class LiftingStack(nn.Module):
 
 __all__ = [
     "ATTN_IMPLS",
-    "CUDNN_ATTN_DTYPES",
     "EMPTY_AUX",
     "INIT_STD",
-    "PORTABLE_ATTN_IMPLS",
     "MLP",
     "CausalConv",
     "ConvBlock",
@@ -493,7 +445,6 @@ __all__ = [
     "WaveletAux",
     "causal_mask",
     "check_attn_impl",
-    "cudnn_attention",
     "dense",
     "layer_norm",
     "lifting_depth",
