@@ -143,9 +143,9 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                    choices=["einsum", "reduce"],  # wpjax.nn.blocks.ATTN_IMPLS
                    help="form of the DP-T or DP-Wavelet network's attentions at sampling time: "
                         "einsum (batched matmuls over batch and heads) or reduce (fused "
-                        "broadcast products in float32, no transposes; "
-                        "DiffusionConfig.inference_attn_impl; default: the trunk's own, "
-                        "einsum); same actions up to float rounding")
+                        "broadcast products in float32, no transposes; faster at small "
+                        "batches only; DiffusionConfig.inference_attn_impl; default: the "
+                        "trunk's own, einsum); same actions up to float rounding")
 
 
 NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache", "conv_impl",

@@ -142,7 +142,9 @@ class DiffusionConfig:
     # sampling time: "einsum" (batched matmuls over batch and heads) or "reduce" (broadcast
     # products summed in float32 in the projections' layout, no transposes:
     # `wpjax.nn.blocks.reduce_attention`). The same function and parameters, so the same
-    # actions up to float rounding. None: the trunk's own `attn_impl`.
+    # actions up to float rounding. None: the trunk's own `attn_impl`. On an H100 "reduce"
+    # sampled 1.04-1.26x faster at batch 16 and 0.69-0.79x as fast over 16,384 envs
+    # (BENCHMARKS.md, GPU session 17): it pays for small batches only.
     inference_attn_impl: str | None = None
 
     def __post_init__(self) -> None:
