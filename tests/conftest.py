@@ -5,6 +5,9 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# the suite runs in two worker processes (pyproject addopts): on a GPU (JAX_PLATFORMS=cuda)
+# neither may preallocate most of the device's memory
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # Most of the suite's time is XLA compiling small programs for the CPU. LLVM's optimisation
 # level sets how fast the compiled code runs (XLA uses no fast-math at any level), and the
 # tests run little compiled work, so they compile at -O0: three whole-suite runs took 14:16,
