@@ -101,12 +101,15 @@ def sampler_arg(s: str) -> tuple[str, int]:
     return name, int(steps)
 
 
-def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
+def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--", *,
+                   attn_impls: bool = False) -> None:
     """Add `{prefix}precision`, `{prefix}dtype`, `{prefix}gelu`, `{prefix}full-horizon`,
     `{prefix}no-condition-cache`, `{prefix}conv-impl` and `{prefix}attn-impl` (dests
     `precision`, `dtype`, `gelu`, `full_horizon`, `no_condition_cache`, `conv_impl`,
     `attn_impl`): a DP network's matmul algorithm, compute dtype, GELU form, sampled tokens,
-    condition encoding, convolution form and attention form at sampling time."""
+    condition encoding, convolution form and attention form at sampling time.
+    `attn_impls=True`: `{prefix}attn-impl` takes one or more forms (a list, default both) for
+    a benchmark that times each."""
     p.add_argument(f"{prefix}precision", default=None, dest="precision", metavar="PRESET",
                    help="matmul algorithm of the policy network at sampling time, a "
                         "jax.lax.DotAlgorithmPreset name such as BF16_BF16_F32 (default: JAX's "
@@ -139,13 +142,17 @@ def numerics_flags(p: argparse.ArgumentParser, prefix: str = "--") -> None:
                         "lax.conv_general_dilated each) or matmul (one matmul of the shifted "
                         "copies; DiffusionConfig.inference_conv_impl; default: the trunk's own, "
                         "matmul); same actions up to float rounding")
-    p.add_argument(f"{prefix}attn-impl", default=None, dest="attn_impl",
-                   choices=["einsum", "reduce"],  # wpjax.nn.blocks.ATTN_IMPLS
-                   help="form of the DP-T or DP-Wavelet network's attentions at sampling time: "
-                        "einsum (batched matmuls over batch and heads) or reduce (fused "
-                        "broadcast products in float32, no transposes; faster at small "
-                        "batches only; DiffusionConfig.inference_attn_impl; default: the "
-                        "trunk's own, einsum); same actions up to float rounding")
+    forms = ["einsum", "reduce"]  # wpjax.nn.blocks.ATTN_IMPLS
+    what = ("form of the DP-T or DP-Wavelet network's attentions at sampling time: einsum "
+            "(batched matmuls over batch and heads) or reduce (fused broadcast products in "
+            "float32, no transposes; faster at small batches only; "
+            "DiffusionConfig.inference_attn_impl); same actions up to float rounding")
+    if attn_impls:
+        p.add_argument(f"{prefix}attn-impl", nargs="+", default=forms, dest="attn_impl",
+                       choices=forms, help=f"each {what}; each is timed (default: both)")
+    else:
+        p.add_argument(f"{prefix}attn-impl", default=None, dest="attn_impl", choices=forms,
+                       help=f"{what}; default: the trunk's own, einsum")
 
 
 NUMERICS = ("precision", "dtype", "gelu", "full_horizon", "condition_cache", "conv_impl",

@@ -5,13 +5,13 @@ import json
 
 import pytest
 
-from experiments import bench_eval, bench_lifting, bench_train, common
+from experiments import bench_eval, bench_lifting, bench_policy, bench_train, common
 from wpjax.algos import diffusion
 from wpjax.lifting import CONV_IMPLS
 from wpjax.nn.blocks import ATTN_IMPLS
 
 
-@pytest.mark.parametrize("module", [bench_lifting, bench_train, bench_eval])
+@pytest.mark.parametrize("module", [bench_lifting, bench_train, bench_eval, bench_policy])
 def test_help_explains_every_flag(module, capsys):
     with pytest.raises(SystemExit) as e:
         module.main(["--help"])
@@ -183,3 +183,44 @@ def test_bench_eval_trunk_picks_the_policy_in_the_loop():
     assert isinstance(pol.config.trunk, TDiffConfig) and pol.config.sampler == "ddpm"
     with pytest.raises(ValueError, match="trunk"):
         bench_eval.dp_policy(True, "ddim", 10, params={}, trunk="bet")
+
+
+def test_bench_policy_times_each_attention_form_at_each_batch(tmp_path):
+    res = bench_policy.main(["--quick", "--batch", "1", "3", "--samplers", "ddim-2",
+                             "--repeats", "2", "--dtype", "bfloat16", "--out", str(tmp_path)])
+    rows = res["rows"]
+    assert [(r["attn_impl"], r["batch"]) for r in rows] == [
+        ("einsum", 1), ("einsum", 3), ("reduce", 1), ("reduce", 3)]
+    for r in rows:
+        assert r["sampler"] == "ddim-2" and 0 < r["min_s"] <= r["median_s"]
+        assert r["windows_per_s"] == pytest.approx(r["batch"] / r["median_s"])
+        assert r["first_s"] > 0
+    # each form's speed is relative to the first form's at the same batch
+    assert rows[0]["vs_first"] == rows[1]["vs_first"] == 1.0
+    assert rows[2]["vs_first"] == pytest.approx(rows[0]["median_s"] / rows[2]["median_s"])
+    assert res["dtype"] == "bfloat16" and "attn_impl" not in res
+    assert res["attn_impls"] == ["einsum", "reduce"]
+    saved = json.loads((tmp_path / "bench_policy.json").read_text())["result"]
+    assert saved["rows"] == rows
+    md = (tmp_path / "bench_policy.md").read_text()
+    assert "| ddim-2 | reduce | 3 |" in md and "matmuls default, bfloat16" in md
+    assert "vs einsum" in md
+    # one form only, given as the usual single flag value
+    args = bench_policy.parser().parse_args(["--attn-impl", "reduce"])
+    assert args.attn_impl == ["reduce"]
+    with pytest.raises(SystemExit):
+        bench_policy.parser().parse_args(["--batch", "0"])
+
+
+def test_policy_call_timer_rejects_bad_actions():
+    import jax
+    import jax.numpy as jnp
+
+    class NaNPolicy:  # the Policy attributes time_policy uses
+        obs_horizon, action_horizon = 2, 8
+
+        def act(self, params, obs, *, key):
+            return jnp.full((self.action_horizon, 2), jnp.nan) + params
+
+    with pytest.raises(RuntimeError, match="non-finite"):
+        bench_policy.time_policy(NaNPolicy(), jnp.float32(0), 2, 1, jax.random.PRNGKey(0))
