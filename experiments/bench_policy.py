@@ -36,6 +36,7 @@ from experiments.common import (
     benchmark_main,
     numerics_flags,
     numerics_label,
+    positive_int,
     sampler_arg,
     sampling_numerics,
     trunk_flag,
@@ -124,21 +125,14 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _positive(s: str) -> int:
-    v = int(s)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--batch", type=_positive, nargs="+", default=[1, 16, 128, 1024, 8192],
+    p.add_argument("--batch", type=positive_int, nargs="+", default=[1, 16, 128, 1024, 8192],
                    help="windows per policy call (default 1 16 128 1024 8192)")
     p.add_argument("--samplers", type=sampler_arg, nargs="+", default=[("ddim", 10)],
                    help="e.g. ddim-10 ddpm-100 (default ddim-10)")
-    p.add_argument("--repeats", type=_positive, default=20,
+    p.add_argument("--repeats", type=positive_int, default=20,
                    help="timed calls per case after the untimed first one (default 20)")
     p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
     trunk_flag(p, "--trunk")

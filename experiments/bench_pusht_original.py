@@ -45,6 +45,7 @@ import numpy as np
 
 from experiments.common import (
     numerics_flags,
+    positive_int,
     sampler_arg,
     sampling_numerics,
     sampling_words,
@@ -315,28 +316,21 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _positive(s: str) -> int:
-    v = int(s)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--processes", type=_positive, nargs="+", default=[os.cpu_count() or 1],
+    p.add_argument("--processes", type=positive_int, nargs="+", default=[os.cpu_count() or 1],
                    help=f"worker process counts to measure (default: cores = {os.cpu_count()})")
-    p.add_argument("--episodes", type=_positive, default=10,
+    p.add_argument("--episodes", type=positive_int, default=10,
                    help="episodes per process (default 10; each up to 300 steps)")
     p.add_argument("--policies", nargs="*", choices=["random", "heuristic"],
                    default=["random", "heuristic"],
                    help="fixed policies (default: both; `--policies` alone: none)")
     p.add_argument("--dp-samplers", type=sampler_arg, nargs="*", default=[], dest="dp_samplers",
                    help="also run DP-T in the loop with these samplers, e.g. ddim-10 ddpm-100")
-    p.add_argument("--dp-envs", type=_positive, nargs="+", default=[os.cpu_count() or 1],
+    p.add_argument("--dp-envs", type=positive_int, nargs="+", default=[os.cpu_count() or 1],
                    dest="dp_envs", help="envs (= processes) of the DP rows (default: cores)")
-    p.add_argument("--dp-steps", type=_positive, default=96, dest="dp_steps",
+    p.add_argument("--dp-steps", type=positive_int, default=96, dest="dp_steps",
                    help="timed control steps per env of the DP rows (after one warm-up call)")
     p.add_argument("--dp-quick", action="store_true", dest="dp_quick",
                    help="tiny DP-T instead of the paper's (a quick check)")

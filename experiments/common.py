@@ -93,6 +93,14 @@ def _csv_list(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 
 
+def positive_int(s: str) -> int:
+    """argparse type: an integer >= 1."""
+    v = int(s)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
 def sampler_arg(s: str) -> tuple[str, int]:
     """argparse type of a diffusion sampler flag: 'ddim-10' -> ('ddim', 10)."""
     name, _, steps = s.partition("-")
