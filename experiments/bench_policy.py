@@ -5,7 +5,7 @@
 
 One policy call is `vmap(policy.act)` over `--batch` observation histories (Push-T's 20-d
 keypoint observations, 2 steps), jitted on JAX's default device: the whole sampler (DDIM or
-DDPM steps of the network) and the returned action chunk (8 steps of 2-d targets). This is
+DDPM steps of the network) and the returned chunk of 2-d target actions (8 at paper size). This is
 the call a robot makes at batch 1, that the original env's benchmark makes at batch 16 (one
 window per env process, `bench_pusht_original --dp-samplers`), and that the MJX eval loop
 makes over thousands of envs (`bench_eval`). The policy is `bench_eval`'s (DP-T or
