@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import benchmark_main
+from experiments.common import benchmark_main, time_calls
 from wpjax import lifting
 
 # Datasheet HBM bandwidth (bytes/s) by jax device_kind substring.
@@ -41,13 +41,8 @@ PEAK_BANDWIDTH = {"H200": 4.8e12, "H100 PCIe": 2.0e12, "H100": 3.35e12, "A100": 
 
 
 def _median_seconds(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile + warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    """Median seconds of `fn(*args)` over `repeats` calls after one that compiles."""
+    return time_calls(lambda: fn(*args), repeats)["median_s"]
 
 
 def _chained(fn, loop: int):

@@ -23,8 +23,6 @@ speed relative to the first form at the same batch.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
 from typing import Any
 
@@ -35,30 +33,15 @@ from experiments.bench_eval import dp_label, dp_policy
 from experiments.common import (
     benchmark_main,
     numerics_flags,
-    numerics_label,
+    numerics_label_of,
     positive_int,
     sampler_arg,
     sampling_numerics,
+    time_calls,
     trunk_flag,
 )
 
 OBS_DIM = 20  # Push-T's keypoint observation (envs.pusht.PushT.observation_size)
-
-
-def time_calls(fn: Any, repeats: int, check: Any = None) -> dict[str, float]:
-    """Seconds of `fn()` (waited for): the first call (compile + run; its output goes to
-    `check`, if given) and the median and min of `repeats` calls after it."""
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    if check is not None:
-        check(out)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return {"first_s": first, "median_s": statistics.median(ts), "min_s": min(ts)}
 
 
 def time_policy(policy: Any, params: Any, batch: int, repeats: int,
@@ -111,8 +94,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
-    keys = ("precision", "dtype", "gelu", "full_horizon", "condition_cache", "conv_impl")
-    numerics = numerics_label(**{k: result[k] for k in keys if k in result})
+    numerics = numerics_label_of(result)  # the attention form is a column, not in `result`
     first = result["attn_impls"][0]
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), median of "
              f"{result['repeats']} calls", "",

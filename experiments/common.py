@@ -18,6 +18,7 @@ import json
 import math
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -793,6 +794,25 @@ def benchmark_main(
     result = run(args)
     report_benchmark(name, to_markdown(result), result, args.out, t0=t0)
     return result
+
+
+def time_calls(fn: Callable[[], Any], repeats: int,
+               check: Callable[[Any], None] | None = None) -> dict[str, float]:
+    """Seconds of `fn()` (its JAX result waited for): the first call (compile + run; its output
+    goes to `check`, if given) and the median and min of `repeats` calls after it."""
+    import jax  # not at the top: bench_pusht_original's env workers import this module
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    if check is not None:
+        check(out)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return {"first_s": first, "median_s": statistics.median(ts), "min_s": min(ts)}
 
 
 def report_benchmark(
