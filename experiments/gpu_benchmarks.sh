@@ -77,27 +77,27 @@ step torch 260 python -m experiments.bench_torch "${q[@]}" "${dev[@]}" --impls e
 # 2. MJX Push-T eval throughput, DP-T paper size in the loop
 step eval 140 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
   --repeats 2 --out "$out/eval"
-# 2a. the same policy sampling in bf16 (DiffusionConfig.inference_dtype), and 4x more envs
+# 2a. the same policy sampling in bf16 (DiffusionConfig.inference_dtype), and 4x more envs;
+#     BF the DDIM-10 bf16 program, G the same with GELU's tanh form (evalgelu's, the A/Bs' base)
+BF=(--samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16)
+G=("${BF[@]}" --gelu tanh)
 step evalbf 200 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[-1]}" "$big" \
-  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --out "$out/eval-bf16"
+  "${BF[@]}" --out "$out/eval-bf16"
 # bf16 with GELU's tanh form (DiffusionConfig.inference_gelu), the fastest DP-T program so far
 step evalgelu 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
-  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --out "$out/eval-bf16-tanh"
+  "${G[@]}" --out "$out/eval-bf16-tanh"
 # the A/B of sampling DP-T on the 9 tokens its executed actions depend on (the default,
 # DiffusionConfig.inference_truncate) against all 16, as DP (--full-horizon)
 step evalfull 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
-  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --full-horizon \
-  --out "$out/eval-bf16-tanh-full"
+  "${G[@]}" --full-horizon --out "$out/eval-bf16-tanh-full"
 # the A/B of MJX's 5x5 factorisations as fused arithmetic (wpjax.linalg, PushT's default on a
 # GPU; evalgelu) against JAX's cuSOLVER / cuBLAS calls (--library-linalg)
 step evallinalg 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
-  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --library-linalg \
-  --out "$out/eval-bf16-tanh-library"
+  "${G[@]}" --library-linalg --out "$out/eval-bf16-tanh-library"
 # the A/B of encoding DP-T's observation tokens once per policy call (the default,
 # DiffusionConfig.inference_cache_condition) against at every denoising step
 step evalcache 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
-  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --no-condition-cache \
-  --out "$out/eval-bf16-tanh-nocache"
+  "${G[@]}" --no-condition-cache --out "$out/eval-bf16-tanh-nocache"
 # 2b. where the eval program's time goes (policy sampling vs env step; command buffers off)
 step profeval 120 python -m experiments.profile_eval "${q[@]}" --n-envs "${envs[-1]}" \
   --steps 16 --out "$out/prof-eval"
@@ -124,7 +124,7 @@ step torchc 400 python -m experiments.bench_torch "${q[@]}" "${dev[@]}" --impls 
   --steps 30 --warmup 5 --out "$out/torch-compile"
 # 8. the paper's own policy in the loop: DP-Wavelet (28 M params) sampling DDIM-10 in bf16 in
 #    MJX and in the original env (same processes as origdp), at 16,384 and 65,536 envs
-W=(--trunk dp-wavelet --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16)
+W=(--trunk dp-wavelet "${BF[@]}")
 step evalw 300 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" "$big" --out "$out/eval-dp-wavelet"
 # the A/B of DP-Wavelet sampling on the 9 tokens the executed actions depend on (the default,
@@ -171,7 +171,7 @@ step origdpattn 90 python -m experiments.bench_pusht_original --policies --dp-sa
 # 10. beyond 65,536 envs: does the GPU still gain from a larger batch (16,384 to 65,536 gave
 #     the bare env 1.42x on session 17's H100)? DP-T DDIM-10 as evalgelu, 2x and 4x its envs
 step evalbig 300 python -m experiments.bench_eval "${q[@]}" --n-envs $((2 * big)) $((4 * big)) \
-  --samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16 --gelu tanh --out "$out/eval-big"
+  "${G[@]}" --out "$out/eval-big"
 # 11. one policy call's time against batch size, each attention form (where the reduce form
 #     stops paying: faster at the original's batch of 16, slower over 16,384 envs), for DP-T
 #     as the official code samples (float32) and DP-Wavelet in bf16
