@@ -26,7 +26,6 @@ the bandwidth.
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import jax
@@ -60,13 +59,7 @@ def _pywt_seconds(x: np.ndarray, wavelet: str, levels: int, repeats: int) -> flo
         coeffs = pywt.wavedec(x, wavelet, mode="periodization", level=levels, axis=-2)
         return pywt.waverec(coeffs, wavelet, mode="periodization", axis=-2)
 
-    roundtrip()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        roundtrip()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return time_calls(roundtrip, repeats)["median_s"]
 
 
 def _jaxwt_roundtrip(wavelet: str, levels: int, length: int):
