@@ -18,7 +18,8 @@
 # the warm-up's compiled programs (the profile compiles anew: it turns command buffers off).
 # QUICK=1 runs every step at tiny sizes (a CPU check of this script).
 # PACK=FILE.tgz re-packs OUT_DIR into FILE.tgz after every step (so a call cut short still
-# returns what finished). SKIP="orig lift" skips those steps.
+# returns what finished). SKIP="orig lift" skips those steps; ONLY="orig evalgelu evalbig" runs
+# those alone, in the script's order (`convimpl` names the first part's steps, convimpl-s1/-s3).
 set -uo pipefail
 out=${1:?usage: gpu_benchmarks.sh OUT_DIR [PROCESSES]}
 procs=${2:-$(nproc)}
@@ -32,10 +33,17 @@ export PYTHONUNBUFFERED=1 SDL_VIDEODRIVER=dummy XLA_PYTHON_CLIENT_MEM_FRACTION=0
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/runs/jaxcache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
 
+wanted() {  # wanted NAME: NAME (or its part, convimpl for convimpl-s1) is in ONLY or ONLY is
+  # empty, and NAME is not in SKIP
+  local part=${1%-s[0-9]}
+  [[ " ${SKIP:-} " != *" $1 "* ]] || return 1
+  [[ -z ${ONLY:-} || " $ONLY " == *" $1 "* || " $ONLY " == *" $part "* ]]
+}
+
 step() {  # step NAME SECONDS CMD...: run CMD under a time limit, log to $out/log-NAME.txt
   local name=$1 limit=$2
   shift 2
-  if [[ " ${SKIP:-} " == *" $name "* ]]; then echo "== $name: skipped"; return; fi
+  if ! wanted "$name"; then echo "== $name: skipped"; return; fi
   local t0=$SECONDS
   timeout "$limit" "$@" 2>&1 | grep --line-buffered -v "Failed to import" > "$out/log-$name.txt"
   echo "== $name: exit ${PIPESTATUS[0]} after $((SECONDS - t0)) s"
@@ -50,7 +58,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm 
 #    by side in background processes (`--compile-only`: no step runs, so little device memory)
 #    that fill the persistent cache; the timed runs then go one at a time and find their
 #    programs compiled.
-if [[ " ${SKIP:-} " != *" convimpl "* ]]; then
+if wanted convimpl; then
   t0=$SECONDS
   for s in 1 3; do
     for c in "DP-Wavelet conv" "DP-Wavelet matmul" "WaveletNet conv" "WaveletNet matmul" \
