@@ -177,8 +177,11 @@ step origdpwattn 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-
 step origdpattn 90 python -m experiments.bench_pusht_original --policies --dp-samplers ddpm-100 \
   --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --dp-attn-impl reduce --out "$out/origdp-reduce"
 # 10. beyond 65,536 envs: does the GPU still gain from a larger batch (16,384 to 65,536 gave
-#     the bare env 1.42x on session 17's H100)? DP-T DDIM-10 as evalgelu, 2x and 4x its envs
-step evalbig 300 python -m experiments.bench_eval "${q[@]}" --n-envs $((2 * big)) $((4 * big)) \
+#     the bare env 1.42x on session 17's H100)? DP-T DDIM-10 as evalgelu, 2x and 4x its envs.
+#     Its own memory fraction: at 262,144 envs the program's buffers take about 42 GB (XLA:CPU's
+#     buffer assignment, session 21), about the 0.5 of an H100 that the other steps get
+step evalbig 300 env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 \
+  python -m experiments.bench_eval "${q[@]}" --n-envs $((2 * big)) $((4 * big)) \
   "${G[@]}" --out "$out/eval-big"
 # 11. one policy call's time against batch size, each attention form (where the reduce form
 #     stops paying: faster at the original's batch of 16, slower over 16,384 envs), for DP-T
