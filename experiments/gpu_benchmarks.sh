@@ -178,6 +178,7 @@ step origdpattn 90 python -m experiments.bench_pusht_original --policies --dp-sa
   --dp-envs "$procs" --dp-steps 48 "${dpq[@]}" --dp-attn-impl reduce --out "$out/origdp-reduce"
 # 10. beyond 65,536 envs: does the GPU still gain from a larger batch (16,384 to 65,536 gave
 #     the bare env 1.42x on session 17's H100)? DP-T DDIM-10 as evalgelu, 2x and 4x its envs.
+#     Session 32's H100: no, 1.011x at 131,072 envs and 0.995x at 262,144 (bare env).
 #     Its own memory fraction: at 262,144 envs the program's buffers take about 42 GB (XLA:CPU's
 #     buffer assignment, session 21), about the 0.5 of an H100 that the other steps get
 step evalbig 300 env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 \
@@ -185,7 +186,8 @@ step evalbig 300 env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 \
   "${G[@]}" --out "$out/eval-big"
 # 11. one policy call's time against batch size, each attention form (where the reduce form
 #     stops paying: faster at the original's batch of 16, slower over 16,384 envs), for DP-T
-#     as the official code samples (float32) and DP-Wavelet in bf16
+#     as the official code samples (float32) and DP-Wavelet in bf16 (session 32's H100: the
+#     reduce form is faster up to batch 128, slower from 1,024)
 pb=(--batch 1 16 128 1024 8192 --repeats 20) pq=()
 if [[ ${QUICK:-0} == 1 ]]; then pb=(--batch 1 4 --repeats 2) pq=(--quick); fi
 step policy 200 python -m experiments.bench_policy "${pq[@]}" "${pb[@]}" --out "$out/policy"
