@@ -187,7 +187,7 @@ step evalbig 300 env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 \
 # 11. one policy call's time against batch size, each attention form (where the reduce form
 #     stops paying: faster at the original's batch of 16, slower over 16,384 envs), for DP-T
 #     as the official code samples (float32) and DP-Wavelet in bf16 (session 32's H100: the
-#     reduce form is faster up to batch 128, slower from 1,024)
+#     reduce form is faster at batch 1 and 16, level at 128, slower from 1,024)
 pb=(--batch 1 16 128 1024 8192 --repeats 20) pq=()
 if [[ ${QUICK:-0} == 1 ]]; then pb=(--batch 1 4 --repeats 2) pq=(--quick); fi
 step policy 200 python -m experiments.bench_policy "${pq[@]}" "${pb[@]}" --out "$out/policy"
