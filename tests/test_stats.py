@@ -188,10 +188,10 @@ def test_decide_identical_inputs_and_shifts():
     assert d.difference == 0.0 and d.lo < 0 < d.hi
     assert abs(d.lo + d.hi) < 0.1 * (d.hi - d.lo)
     assert d.verdict == stats.UNDECIDED
-    # identical rows on shared starts: [0, 0]; A is certainly not better, and not worse
+    # identical rows on shared starts: exactly [0, 0]: not better, not worse (not decided)
     row = np.tile(rng.uniform(size=(1, 200)), (3, 1))
     d = stats.decide(row, row, kind=">", key=key)
-    assert (d.lo, d.hi, d.verdict) == (0.0, 0.0, stats.REFUTED)
+    assert (d.lo, d.hi, d.verdict) == (0.0, 0.0, stats.UNDECIDED)
     assert stats.decide(row, row, kind=">=", margin=0.01, key=key).verdict == stats.REPRODUCED
     # +c on every rollout: centred on c; exactly [c, c] when the rows agree and starts are shared
     c = 0.03
@@ -243,12 +243,14 @@ def test_seed_variance_between_independent_trainings():
         (0.01, 0.2, ">", 0.0, stats.REPRODUCED),
         (0.0, 0.2, ">", 0.0, stats.UNDECIDED),  # lo must be strictly above 0
         (-0.1, 0.2, ">", 0.0, stats.UNDECIDED),
-        (-0.3, 0.0, ">", 0.0, stats.REFUTED),  # no positive difference in the interval
-        (-0.3, -0.1, ">", 0.0, stats.REFUTED),
+        (-0.3, 0.0, ">", 0.0, stats.UNDECIDED),  # touching 0 decides nothing
+        (0.0, 0.0, ">", 0.0, stats.UNDECIDED),  # e.g. both methods never complete 5 tasks
+        (-0.3, -0.001, ">", 0.0, stats.REFUTED),
         (-0.04, 0.02, ">=", 0.05, stats.REPRODUCED),  # not worse by 0.05 or more
         (-0.05, 0.02, ">=", 0.05, stats.UNDECIDED),
         (-0.2, -0.049, ">=", 0.05, stats.UNDECIDED),
-        (-0.2, -0.05, ">=", 0.05, stats.REFUTED),  # worse by at least the margin
+        (-0.2, -0.05, ">=", 0.05, stats.UNDECIDED),
+        (-0.2, -0.051, ">=", 0.05, stats.REFUTED),  # worse by more than the margin
         (0.1, 0.3, ">=", 0.05, stats.REPRODUCED),
     ],
 )

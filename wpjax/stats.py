@@ -402,9 +402,11 @@ def bootstrap_differences(
       starts differ between seeds (e.g. each seed's starts drawn from its own key): pairing
       seed i of A with seed i of B would be arbitrary, as the seeds are independent trainings.
 
-    Known limits: with few seeds the between-seed part of the variance is underestimated by
-    (n_seeds - 1) / n_seeds (2/3 at 3 seeds; the plug-in variance) and the seed draw has few
-    distinct outcomes (10 multisets of 3), so intervals at 3 seeds are approximate. The
+    Known limits: for rare outcomes (a handful of successes in thousands of rollouts, e.g.
+    kitchen T5 at a small budget) the percentile interval is too narrow. With few seeds the
+    between-seed part of the variance is underestimated by (n_seeds - 1) / n_seeds (2/3 at 3
+    seeds; the plug-in variance) and the seed draw has few distinct outcomes (10 multisets of
+    3), so intervals at 3 seeds are approximate. The
     entropy's plug-in estimate is biased low on resampled data (duplicates); the bias is
     similar for both methods at equal rollout counts and mostly cancels in the difference.
 
@@ -470,15 +472,17 @@ def claim_threshold(kind: str, margin: float = 0.0) -> float:
 def claim_verdict(lo: float, hi: float, *, kind: str, margin: float = 0.0) -> str:
     """Verdict on the claim "A - B > t" (t = `claim_threshold`) from the CI [lo, hi] of A - B.
 
-    - reproduced: lo > t (every difference in the interval satisfies the claim);
-    - refuted: hi <= t (none does);
-    - not decided at this budget: otherwise (the interval straddles t).
+    - reproduced: lo > t (the whole interval is above t);
+    - refuted: hi < t (the whole interval is below t);
+    - not decided at this budget: otherwise (the interval contains t).
 
-    '>' (superiority, t = 0): reproduced when the whole CI is above 0, refuted when none of
-    it is (identical methods on paired data give [0, 0]: refuted, A is not better).
-    '>=' (non-inferiority with margin m, t = -m): A is not worse than B by m or more;
-    reproduced when lo > -m, the usual non-inferiority test (a two-sided 95% CI is a one-sided
-    2.5% test of "A - B <= -m"); refuted when hi <= -m (A is worse by at least m).
+    '>' (superiority, t = 0): reproduced when the whole CI is above 0, refuted when the whole
+    CI is below 0. '>=' (non-inferiority with margin m, t = -m): A is not worse than B by m or
+    more; reproduced when lo > -m, the usual non-inferiority test (a two-sided 95% CI is a
+    one-sided 2.5% test of "A - B <= -m"); refuted when hi < -m (A is worse by more than m).
+    An interval that touches t decides nothing: [0, 0] arises when both methods never (or
+    always) reach an outcome, e.g. no rollout completes 5 tasks at a small budget, a floor
+    effect of the budget rather than evidence against the claim.
     """
     t = claim_threshold(kind, margin)
     lo, hi = float(lo), float(hi)
@@ -486,7 +490,7 @@ def claim_verdict(lo: float, hi: float, *, kind: str, margin: float = 0.0) -> st
         raise ValueError(f"the interval must be finite with lo <= hi, got [{lo}, {hi}]")
     if lo > t:
         return REPRODUCED
-    if hi <= t:
+    if hi < t:
         return REFUTED
     return UNDECIDED
 
