@@ -302,10 +302,7 @@ def test_bad_inputs_have_clear_errors():
         lifting.analyze(jnp.ones((16, 1), jnp.int32), "haar")
     with pytest.raises(ValueError, match="channels=3"):
         lifting.analyze(jnp.ones((16, 2)), lifting.init(jax.random.key(0), 3, 1))
-    with pytest.raises(ValueError, match="needs the original time `length`"):
-        c = lifting.analyze(jnp.ones((16, 1)), "db2", levels=2, mode="causal")
-        lifting.synthesize(c, "db2", mode="causal")
-    with pytest.raises(ValueError, match="do not match"):
+    with pytest.raises(ValueError, match="length=40 conflicts with coeffs.length=16"):
         c = lifting.analyze(jnp.ones((16, 1)), "db2", levels=2, mode="causal")
         lifting.synthesize(c, "db2", mode="causal", length=40)
     with pytest.raises(ValueError, match="unknown fixed redundant wavelet"):

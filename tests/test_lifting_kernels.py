@@ -71,7 +71,7 @@ def test_halo_kernels_with_several_runs_per_signal(run, lanes):
     assert lifting_kernels.halo_tiles(1, 16, 4, 4, 64, 4)[0] == 16
     ours = lifting_kernels._halo_analyze(x, DB2, 3, True, run=run, lanes=lanes)
     ref = lifting.analyze(x, "db2", levels=3, kernel="xla")
-    assert_coeffs_close(lifting.Coeffs(*ours), ref)
+    assert_coeffs_close(lifting.Coeffs(*ours, "db2", "periodization", 128), ref)
     back = lifting_kernels._halo_synthesize(ref.approx, ref.details, DB2, True, run=run,
                                             lanes=lanes)
     np.testing.assert_allclose(np.asarray(back), np.asarray(x), atol=2e-6)
@@ -93,7 +93,7 @@ def test_pallas_gradients_match_finite_differences_and_xla(wavelet):
 
     def loss(x, kernel):
         c = lifting.analyze(x, wavelet, levels=2, kernel=kernel)
-        y = lifting.synthesize(c._replace(approx=jnp.sin(c.approx)), wavelet, kernel=kernel)
+        y = lifting.synthesize(c.replace(approx=jnp.sin(c.approx)), wavelet, kernel=kernel)
         return jnp.sum(jnp.tanh(c.details[1]) * w) + jnp.sum(y**2)
 
     g = jax.grad(loss)(x, "pallas")
@@ -138,7 +138,7 @@ def test_forward_mode_and_compositions_match_xla(wavelet):
 
     def loss(x, kernel):
         c = lifting.analyze(x, wavelet, levels=2, kernel=kernel)
-        y = lifting.synthesize(c._replace(approx=jnp.sin(c.approx)), wavelet, kernel=kernel)
+        y = lifting.synthesize(c.replace(approx=jnp.sin(c.approx)), wavelet, kernel=kernel)
         return jnp.sum(jnp.tanh(c.details[1])) + jnp.sum(y**3)
 
     def close(a, b, tol=1e-4):
@@ -160,7 +160,7 @@ def test_forward_mode_and_compositions_match_xla(wavelet):
     # synthesis batched over the details but not the approx (broadcast inside the rule)
     c = lifting.analyze(x, wavelet, levels=2, kernel="xla")
     synth = lambda kernel: lambda d: lifting.synthesize(  # noqa: E731
-        c._replace(details=d), wavelet, kernel=kernel)
+        c.replace(details=d), wavelet, kernel=kernel)
     ds = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), c.details)
     close(jax.vmap(synth("pallas"))(ds), jax.vmap(synth("xla"))(ds))
 

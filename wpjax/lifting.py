@@ -1,6 +1,11 @@
 """Lifting-scheme wavelet transforms on `(..., time, channels)` arrays, pure and jit-compiled.
 
-Three families share one entry point, `analyze` / `synthesize`:
+Three families share one entry point, `analyze` / `synthesize`. Coefficients record the
+transform they came from (static pytree metadata: classical `Coeffs` their wavelet, mode,
+length and levels; `RedundantCoeffs` their lifting kind, dilations and causality), so
+``synthesize(coeffs)`` needs nothing else (a learned lifting also needs its params) and an
+explicit argument that disagrees with the record raises. `mra` returns per-band
+reconstructions that sum to the signal (a multiresolution analysis, for plots and notebooks).
 
 * **Classical, decimated, multi-level** (`analyze(x, "db2", levels=3, mode=...)`): Haar, db2
   (Daubechies–Sweldens factorisation), CDF 5/3 and CDF 9/7 as lifting steps on the even/odd
@@ -41,11 +46,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import operator
 from collections.abc import Sequence
-from typing import Literal, NamedTuple
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from wpjax import lifting_kernels
 from wpjax.checks import check_finite, check_floating, check_rank
@@ -55,6 +62,22 @@ MODES = ("periodization", "causal")
 Kernel = Literal["auto", "xla", "pallas"]
 KERNELS = ("auto", "xla", "pallas")
 _LAYOUT = "(..., time, channels)"
+
+
+def _int_arg(name: str, value: Any, minimum: int = 1) -> int:
+    """`value` as a Python int >= `minimum`: Python and NumPy integers pass, bools and floats
+    are refused (``levels=True`` would otherwise be one level)."""
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be an int >= {minimum}, got the bool {value!r}")
+    try:
+        out = operator.index(value)
+    except TypeError:
+        raise TypeError(
+            f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__})"
+        ) from None
+    if out < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {out}")
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,11 +253,67 @@ def _lift(e: jax.Array, o: jax.Array, scheme: LiftingScheme, inverse: bool):
     return e, o
 
 
-class Coeffs(NamedTuple):
-    """Decimated coefficients: `approx` (..., T_L, C); `details[l]` of level l+1, finest first."""
+def _details_tuple(owner: str, details: Any) -> tuple:
+    if not isinstance(details, (tuple, list)):
+        raise TypeError(
+            f"{owner}.details must be a tuple of arrays (one per level, finest first), "
+            f"got {type(details).__name__}"
+        )
+    if not details:
+        raise ValueError(
+            f"{owner}.details is empty: a transform has at least one level, so one detail "
+            "array per level (finest first)"
+        )
+    return tuple(details)
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=("approx", "details"),
+    meta_fields=("wavelet", "mode", "length"),
+)
+@dataclasses.dataclass(frozen=True)
+class Coeffs:
+    """Decimated coefficients and the transform that made them.
+
+    Arrays (pytree leaves): `approx` (..., T_L, C) and `details[l]` (..., T_l, C) of level
+    l+1, finest first. Static metadata (part of the tree structure, so it passes through
+    `jit`, `vmap`, `grad` and `jax.tree.map` unchanged): `wavelet`, `mode` and the signal's
+    time `length`; `levels` is ``len(details)``. `synthesize(coeffs)` reads all of them.
+    Change arrays with `replace` (e.g. ``c.replace(approx=0 * c.approx)``).
+    """
 
     approx: jax.Array
     details: tuple[jax.Array, ...]
+    wavelet: str
+    mode: Mode
+    length: int
+
+    def __post_init__(self) -> None:
+        # Runs again whenever JAX rebuilds the tree (leaves may then be tracers or
+        # placeholders), so only the static fields and the tree's shape are checked here.
+        details = _details_tuple("Coeffs", self.details)
+        object.__setattr__(self, "details", details)
+        _scheme(self.wavelet)
+        if self.mode not in MODES:
+            raise ValueError(f"Coeffs.mode: unknown mode {self.mode!r}; choose one of {MODES}")
+        levels = len(details)
+        length = _int_arg("Coeffs.length", self.length, 2**levels)
+        if self.mode == "periodization" and length % 2**levels:
+            raise ValueError(
+                f"Coeffs.length={length} is not divisible by 2**levels = {2**levels}, as "
+                "mode='periodization' needs"
+            )
+        object.__setattr__(self, "length", length)
+
+    @property
+    def levels(self) -> int:
+        """Number of levels: one detail array each."""
+        return len(self.details)
+
+    def replace(self, **changes: Any) -> Coeffs:
+        """A copy with some fields replaced (`dataclasses.replace`)."""
+        return dataclasses.replace(self, **changes)
 
 
 def _level_lengths(length: int, levels: int, mode: str, scheme: LiftingScheme) -> tuple[int, ...]:
@@ -252,6 +331,9 @@ def _level_lengths(length: int, levels: int, mode: str, scheme: LiftingScheme) -
 
 def valid_lengths(levels: int, mode: Mode = "periodization", limit: int = 64) -> list[int]:
     """Lengths up to `limit` that `analyze(..., levels=levels, mode=mode)` accepts."""
+    levels, limit = _int_arg("levels", levels), _int_arg("limit", limit)
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {MODES}")
     if mode == "periodization":
         return [n for n in range(1, limit + 1) if n % (2**levels) == 0]
     return list(range(2**levels, limit + 1))
@@ -261,8 +343,6 @@ def _check_classical(x: jax.Array, wavelet: str, levels: int, mode: str) -> Lift
     scheme = _scheme(wavelet)
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {MODES}")
-    if not isinstance(levels, int) or levels < 1:
-        raise ValueError(f"levels must be a positive int, got {levels!r}")
     check_rank("x", x, 2, _LAYOUT)
     check_floating("x", x)
     n = x.shape[-2]
@@ -360,7 +440,9 @@ def _synthesize_periodic_level(e: jax.Array, o: jax.Array, scheme: LiftingScheme
 
 
 @functools.partial(jax.jit, static_argnames=("wavelet", "levels", "mode"))
-def _analyze_classical(x: jax.Array, wavelet: str, levels: int, mode: str) -> Coeffs:
+def _analyze_classical(
+    x: jax.Array, wavelet: str, levels: int, mode: str
+) -> tuple[jax.Array, tuple[jax.Array, ...]]:
     scheme = WAVELETS[wavelet]
     details = []
     s = x
@@ -375,18 +457,22 @@ def _analyze_classical(x: jax.Array, wavelet: str, levels: int, mode: str) -> Co
             e, o = _lift(s[..., 0::2, :], s[..., 1::2, :], scheme, inverse=False)
         details.append(o * scheme.scale_o)
         s = e * scheme.scale_e
-    return Coeffs(s, tuple(details))
+    return s, tuple(details)
 
 
 @functools.partial(jax.jit, static_argnames=("wavelet", "mode", "lengths"))
 def _synthesize_classical(
-    coeffs: Coeffs, wavelet: str, mode: str, lengths: tuple[int, ...]
+    approx: jax.Array,
+    details: tuple[jax.Array, ...],
+    wavelet: str,
+    mode: str,
+    lengths: tuple[int, ...],
 ) -> jax.Array:
     scheme = WAVELETS[wavelet]
-    s = coeffs.approx
-    for level in reversed(range(len(coeffs.details))):
+    s = approx
+    for level in reversed(range(len(details))):
         e = s / scheme.scale_e
-        o = coeffs.details[level] / scheme.scale_o
+        o = details[level] / scheme.scale_o
         if mode == "periodization":
             s = _synthesize_periodic_level(e, o, scheme)
             continue
@@ -457,6 +543,17 @@ class RedundantParams:
     dilations: tuple[int, ...]
     causal: bool = True
 
+    def __post_init__(self) -> None:  # static fields and tree shape only (see `Coeffs`)
+        levels = len(self.dilations)
+        if levels < 1 or len(self.predict) != levels or len(self.update) != levels:
+            raise ValueError(
+                f"RedundantParams needs one predict and one update stack per level: got "
+                f"{len(self.predict)} predict, {len(self.update)} update stacks and "
+                f"{levels} dilations"
+            )
+        if any(len(stack) < 1 for stack in (*self.predict, *self.update)):
+            raise ValueError("RedundantParams: every predict/update stack needs >= 1 kernel")
+
 
 @functools.partial(
     jax.tree_util.register_dataclass, data_fields=(), meta_fields=("wavelet", "dilations")
@@ -468,24 +565,89 @@ class FixedRedundantParams:
     wavelet: str
     dilations: tuple[int, ...]
 
+    def __post_init__(self) -> None:
+        fixed_level(self.wavelet)
+        dilations = dilation_schedule(max(len(self.dilations), 1), self.dilations)
+        object.__setattr__(self, "dilations", dilations)
 
-class RedundantCoeffs(NamedTuple):
-    """Redundant coefficients, all (..., T, C): the smooth stream and one detail per level."""
+
+LIFTINGS = ("learned", "haar", "db2")
+
+
+def _lifting_of(params: RedundantParams | FixedRedundantParams) -> tuple[str, bool]:
+    """(lifting kind, causal) of redundant params: "learned" or the fixed wavelet's name."""
+    if isinstance(params, FixedRedundantParams):
+        return params.wavelet, True
+    return "learned", bool(params.causal)
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=("smooth", "details"),
+    meta_fields=("lifting", "dilations", "causal"),
+)
+@dataclasses.dataclass(frozen=True)
+class RedundantCoeffs:
+    """Redundant coefficients and the structure of the lifting that made them.
+
+    Arrays (pytree leaves), all (..., T, C): the `smooth` stream and `details[l]` of level
+    l+1, finest first. Static metadata: `lifting` ("learned", or the fixed wavelet "haar" /
+    "db2"), the per-level `dilations` and `causal`. Fixed liftings are all static, so
+    `synthesize(coeffs)` rebuilds them; a learned one needs its params, which must have this
+    structure (the weights themselves are arrays and cannot be recorded). Change arrays with
+    `replace`.
+    """
 
     smooth: jax.Array
     details: tuple[jax.Array, ...]
+    lifting: str
+    dilations: tuple[int, ...]
+    causal: bool = True
+
+    def __post_init__(self) -> None:  # static fields and tree shape only (see `Coeffs`)
+        details = _details_tuple("RedundantCoeffs", self.details)
+        object.__setattr__(self, "details", details)
+        if self.lifting not in LIFTINGS:
+            raise ValueError(
+                f"RedundantCoeffs.lifting: unknown lifting {self.lifting!r}; choose one of "
+                f"{LIFTINGS}"
+            )
+        dilations = dilation_schedule(len(details), self.dilations)
+        object.__setattr__(self, "dilations", dilations)
+        if not isinstance(self.causal, (bool, np.bool_)):
+            raise TypeError(f"RedundantCoeffs.causal must be a bool, got {self.causal!r}")
+        if self.lifting != "learned" and not self.causal:
+            raise ValueError(f"RedundantCoeffs: the fixed {self.lifting!r} lifting is causal")
+
+    @property
+    def levels(self) -> int:
+        """Number of levels: one detail stream each."""
+        return len(self.details)
+
+    def replace(self, **changes: Any) -> RedundantCoeffs:
+        """A copy with some fields replaced (`dataclasses.replace`)."""
+        return dataclasses.replace(self, **changes)
 
 
 def dilation_schedule(
     levels: int, dilations: Literal["constant", "exponential"] | Sequence[int] = "constant"
 ) -> tuple[int, ...]:
     """Per-level dilations: "constant" = 2 everywhere (official code), "exponential" = 2**l."""
-    if dilations == "constant":
-        return (2,) * levels
-    if dilations == "exponential":
-        return tuple(2**level for level in range(levels))
-    out = tuple(int(d) for d in dilations)
-    if len(out) != levels or any(d < 1 for d in out):
+    levels = _int_arg("levels", levels)
+    if isinstance(dilations, str):
+        if dilations == "constant":
+            return (2,) * levels
+        if dilations == "exponential":
+            return tuple(2**level for level in range(levels))
+        raise ValueError(
+            f"dilations must be 'constant', 'exponential' or {levels} positive ints, "
+            f"got {dilations!r}"
+        )
+    try:
+        out = tuple(_int_arg("dilations", d) for d in dilations)
+    except (TypeError, ValueError):
+        out = ()
+    if len(out) != levels:
         raise ValueError(f"dilations must be {levels} positive ints, got {dilations!r}")
     return out
 
@@ -501,12 +663,15 @@ def init(
     causal: bool = True,
     dtype: jnp.dtype = jnp.float32,
 ) -> RedundantParams:
-    """Random learnable lifting params: `levels` levels of `depth`-layer P and U conv stacks."""
-    if channels < 1 or levels < 1 or kernel_size < 1 or depth < 1:
-        raise ValueError(
-            "channels, levels, kernel_size and depth must be >= 1, got "
-            f"{channels}, {levels}, {kernel_size}, {depth}"
-        )
+    """Random learnable lifting params: `levels` levels of `depth`-layer P and U conv stacks.
+
+    Every kernel is (kernel_size, channels, channels), normal with std
+    ``1 / sqrt(kernel_size * channels)``.
+    """
+    channels, levels = _int_arg("channels", channels), _int_arg("levels", levels)
+    kernel_size, depth = _int_arg("kernel_size", kernel_size), _int_arg("depth", depth)
+    if not isinstance(causal, (bool, np.bool_)):
+        raise TypeError(f"causal must be a bool, got {causal!r}")
     dil = dilation_schedule(levels, dilations)
     scale = 1.0 / math.sqrt(kernel_size * channels)
     keys = jax.random.split(key, (levels, 2, depth))
@@ -520,7 +685,7 @@ def init(
         predict=tuple(stack(keys[level, 0]) for level in range(levels)),
         update=tuple(stack(keys[level, 1]) for level in range(levels)),
         dilations=dil,
-        causal=causal,
+        causal=bool(causal),
     )
 
 
@@ -618,7 +783,7 @@ def fixed_level_synthesize(
 @jax.jit
 def _analyze_redundant(
     x: jax.Array, params: RedundantParams | FixedRedundantParams
-) -> RedundantCoeffs:
+) -> tuple[jax.Array, tuple[jax.Array, ...]]:
     s, details = x, []
     for level, dilation in enumerate(params.dilations):
         even, odd = s, s
@@ -630,16 +795,18 @@ def _analyze_redundant(
             d = odd - _conv_stack(even, params.predict[level], dilation, params.causal)
             s = even + _conv_stack(d, params.update[level], dilation, params.causal)
         details.append(d)
-    return RedundantCoeffs(s, tuple(details))
+    return s, tuple(details)
 
 
 @jax.jit
 def _synthesize_redundant(
-    coeffs: RedundantCoeffs, params: RedundantParams | FixedRedundantParams
+    smooth: jax.Array,
+    details: tuple[jax.Array, ...],
+    params: RedundantParams | FixedRedundantParams,
 ) -> jax.Array:
-    s = coeffs.smooth
+    s = smooth
     for level in reversed(range(len(params.dilations))):
-        dilation, d = params.dilations[level], coeffs.details[level]
+        dilation, d = params.dilations[level], details[level]
         if isinstance(params, FixedRedundantParams):
             even, odd = fixed_level_synthesize(
                 fixed_level(params.wavelet), s, d, dilation=dilation
@@ -651,17 +818,122 @@ def _synthesize_redundant(
     return s
 
 
-def _check_redundant(x: jax.Array, params: RedundantParams | FixedRedundantParams) -> None:
+def _check_params(params: RedundantParams | FixedRedundantParams) -> int | None:
+    """Channels of learned params, after checking that every kernel is (K, C, C) with one C
+    (None for fixed params, which take any channels)."""
+    if isinstance(params, FixedRedundantParams):
+        return None
+    channels = None
+    for name, stacks in (("predict", params.predict), ("update", params.update)):
+        for level, stack in enumerate(stacks):
+            for i, kernel in enumerate(stack):
+                shape = tuple(getattr(kernel, "shape", ()))
+                ok = len(shape) == 3 and shape[1] == shape[2]
+                if ok and channels is not None and shape[1] != channels:
+                    ok = False
+                if not ok:
+                    same = "" if channels is None else f" with C={channels} as every kernel before"
+                    raise ValueError(
+                        f"params.{name}[{level}][{i}] must have shape (kernel_size, C, C){same}, "
+                        f"got {shape}; params stacked over seeds go through jax.vmap around "
+                        "analyze/synthesize"
+                    )
+                channels = shape[1]
+    return channels
+
+
+def _check_redundant(x: jax.Array, channels: int | None) -> None:
     check_rank("x", x, 2, _LAYOUT)
     check_floating("x", x)
-    if isinstance(params, RedundantParams):
-        channels = params.predict[0][0].shape[1]
-        if x.shape[-1] != channels:
-            raise ValueError(
-                f"x must have shape {_LAYOUT} with channels={channels} (from params), "
-                f"got {tuple(x.shape)}"
-            )
+    if channels is not None and x.shape[-1] != channels:
+        raise ValueError(
+            f"x must have shape {_LAYOUT} with channels={channels} (from params), "
+            f"got {tuple(x.shape)}"
+        )
     check_finite("x", x)
+
+
+def _check_kernel_redundant(kernel: str) -> None:
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown kernel {kernel!r}; choose one of {KERNELS}")
+    if kernel == "pallas":
+        raise ValueError(
+            "kernel='pallas' runs classical wavelets only; the redundant lifting runs on XLA "
+            "(use 'auto' or 'xla')"
+        )
+
+
+def _check_same_dtype(name: str, array: jax.Array, ref_name: str, ref: jax.Array) -> None:
+    if array.dtype != ref.dtype:
+        raise TypeError(
+            f"{name} has dtype {array.dtype} but {ref_name} has {ref.dtype}: cast the "
+            "coefficients to one dtype"
+        )
+
+
+def _check_classical_coeffs(coeffs: Coeffs, scheme: LiftingScheme) -> tuple[int, ...]:
+    """Check every coefficient array against `coeffs.approx` (batch and channels) and the
+    recorded length (time); returns each level's input length."""
+    approx, levels, length = coeffs.approx, coeffs.levels, coeffs.length
+    check_rank("coeffs.approx", approx, 2, _LAYOUT)
+    check_floating("coeffs.approx", approx)
+    lead, channels = tuple(approx.shape[:-2]), approx.shape[-1]
+    expected = _level_lengths(length, levels + 1, coeffs.mode, scheme)[1:]
+    source = (
+        f"a length-{length} signal with {levels} levels of {coeffs.wavelet!r} "
+        f"mode={coeffs.mode!r}"
+    )
+    if approx.shape[-2] != expected[-1]:
+        raise ValueError(
+            f"coeffs.approx has {approx.shape[-2]} time steps, but {source} gives "
+            f"{expected[-1]}"
+        )
+    for level, d in enumerate(coeffs.details):
+        name = f"coeffs.details[{level}]"
+        check_rank(name, d, 2, _LAYOUT)
+        want = lead + (expected[level], channels)
+        if tuple(d.shape) != want:
+            raise ValueError(
+                f"{name} (level {level + 1}) must have shape {want}: the batch {lead} and "
+                f"{channels} channels of coeffs.approx, and the {expected[level]} time steps "
+                f"of {source}; got {tuple(d.shape)}"
+            )
+        _check_same_dtype(name, d, "coeffs.approx", approx)
+    return _level_lengths(length, levels, coeffs.mode, scheme)
+
+
+def _check_redundant_coeffs(coeffs: RedundantCoeffs, channels: int | None) -> None:
+    smooth = coeffs.smooth
+    check_rank("coeffs.smooth", smooth, 2, _LAYOUT)
+    check_floating("coeffs.smooth", smooth)
+    if channels is not None and smooth.shape[-1] != channels:
+        raise ValueError(
+            f"coeffs.smooth must have shape {_LAYOUT} with channels={channels} (from params), "
+            f"got {tuple(smooth.shape)}"
+        )
+    for level, d in enumerate(coeffs.details):
+        name = f"coeffs.details[{level}]"
+        check_rank(name, d, 2, _LAYOUT)
+        if d.shape != smooth.shape:
+            raise ValueError(
+                f"{name} (level {level + 1}) must have the shape of coeffs.smooth "
+                f"{tuple(smooth.shape)} (every redundant stream is (..., T, C)), "
+                f"got {tuple(d.shape)}"
+            )
+        _check_same_dtype(name, d, "coeffs.smooth", smooth)
+
+
+def _agree(name: str, given: Any, recorded: Any) -> None:
+    if given is not None and given != recorded:
+        raise ValueError(
+            f"{name}={given!r} conflicts with coeffs.{name}={recorded!r}, which analyze "
+            f"recorded; drop the argument (synthesize reads it from the coefficients) or pass "
+            f"{recorded!r}"
+        )
+
+
+def _describe(lifting: str, dilations: tuple[int, ...], causal: bool) -> str:
+    return f"lifting={lifting!r}, dilations={dilations}, causal={causal}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -675,77 +947,166 @@ def analyze(
     x: jax.Array,
     wavelet: str | Params = "db2",
     *,
-    levels: int = 1,
-    mode: Mode = "periodization",
+    levels: int | None = None,
+    mode: Mode | None = None,
     kernel: Kernel = "auto",
 ) -> Coeffs | RedundantCoeffs:
     """Wavelet analysis along time of `x` (..., T, C).
 
-    With a wavelet name: decimated `Coeffs(approx (..., T/2**L, C), details)` (finest detail
-    first). With `RedundantParams` (from `init`) or `FixedRedundantParams` (from `fixed`):
-    `RedundantCoeffs(smooth, details)`, every stream (..., T, C); `levels`/`mode` are taken
-    from the params. `kernel` picks the classical path: ``"auto"`` (one-pass Pallas kernels
-    where they apply on a GPU, else XLA), ``"xla"`` or ``"pallas"`` (see the module doc).
+    With a wavelet name: decimated `Coeffs(approx (..., T/2**L, C), details, wavelet, mode,
+    length=T)` (finest detail first); `levels` defaults to 1 and `mode` to
+    ``"periodization"``. With `RedundantParams` (from `init`) or `FixedRedundantParams` (from
+    `fixed`): `RedundantCoeffs(smooth, details, ...)`, every stream (..., T, C); the params fix
+    the levels (a `levels` that differs raises) and there is no `mode`. `kernel` picks the
+    classical path: ``"auto"`` (one-pass Pallas kernels where they apply on a GPU, else XLA),
+    ``"xla"`` or ``"pallas"`` (see the module doc).
     """
     if isinstance(wavelet, (RedundantParams, FixedRedundantParams)):
-        _check_redundant(x, wavelet)
-        return _analyze_redundant(x, wavelet)
+        params = wavelet
+        if levels is not None and _int_arg("levels", levels) != len(params.dilations):
+            raise ValueError(
+                f"levels={levels!r} conflicts with the params' {len(params.dilations)} levels; "
+                "drop `levels` (redundant params fix it)"
+            )
+        if mode is not None:
+            raise ValueError(
+                f"mode={mode!r} applies to classical wavelets only; the redundant lifting has "
+                "one boundary (zero history before t=0): drop `mode`"
+            )
+        _check_kernel_redundant(kernel)
+        _check_redundant(x, _check_params(params))
+        smooth, details = _analyze_redundant(x, params)
+        kind, causal = _lifting_of(params)
+        return RedundantCoeffs(smooth, details, kind, params.dilations, causal)
+    levels = 1 if levels is None else _int_arg("levels", levels)
+    mode = "periodization" if mode is None else mode
     scheme = _check_classical(x, wavelet, levels, mode)
     if _use_pallas(kernel, scheme, x.shape, levels, x.dtype, mode):
         interpret = jax.default_backend() == "cpu"
         approx, details = lifting_kernels.analyze(x, _kernel_spec(scheme), levels, interpret)
-        return Coeffs(approx, details)
-    return _analyze_classical(x, wavelet, levels, mode)
+    else:
+        approx, details = _analyze_classical(x, wavelet, levels, mode)
+    return Coeffs(approx, tuple(details), wavelet, mode, x.shape[-2])
 
 
 def synthesize(
     coeffs: Coeffs | RedundantCoeffs,
-    wavelet: str | Params = "db2",
+    wavelet: str | Params | None = None,
     *,
-    mode: Mode = "periodization",
+    mode: Mode | None = None,
     length: int | None = None,
     kernel: Kernel = "auto",
 ) -> jax.Array:
     """Inverse of `analyze`: coefficients -> signal (..., T, C).
 
-    Classical: pass the same `wavelet` and `mode`; in ``"causal"`` mode also the original
-    time `length` (static), since padded levels make it ambiguous. Redundant: pass the params.
-    `kernel` as in `analyze` (either path inverts either path's coefficients).
+    Classical `Coeffs` record their wavelet, mode and length, so ``synthesize(coeffs)`` needs
+    nothing else; a `wavelet`, `mode` or `length` passed anyway must equal the record (else
+    ValueError naming both). Redundant: pass the params for a learned lifting (their
+    structure must match the record: lifting kind, dilations, causal); a fixed one is rebuilt
+    from the record. Every coefficient array is checked against the others (batch, channels,
+    time steps, dtype) and against the params (channels). `kernel` as in `analyze` (either
+    path inverts either path's coefficients).
     """
-    if isinstance(wavelet, (RedundantParams, FixedRedundantParams)):
-        if not isinstance(coeffs, RedundantCoeffs) or len(coeffs.details) != len(
-            wavelet.dilations
-        ):
-            raise ValueError(
-                f"coeffs must be RedundantCoeffs with {len(wavelet.dilations)} details "
-                "(from analyze with the same params)"
-            )
-        return _synthesize_redundant(coeffs, wavelet)
-    scheme = _scheme(wavelet)
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; choose one of {MODES}")
+    if isinstance(coeffs, RedundantCoeffs):
+        return _synthesize_redundant_checked(coeffs, wavelet, mode, length, kernel)
     if not isinstance(coeffs, Coeffs):
-        raise ValueError("coeffs must be Coeffs (from analyze with a wavelet name)")
-    levels = len(coeffs.details)
-    if mode == "periodization":
-        length = coeffs.details[0].shape[-2] * 2
-    elif length is None:
-        raise ValueError("synthesize(..., mode='causal') needs the original time `length`")
-    lengths = _level_lengths(length, levels, mode, scheme)
-    expected = _level_lengths(length, levels + 1, mode, scheme)[1:]
-    got = tuple(d.shape[-2] for d in coeffs.details)
-    if got != expected or coeffs.approx.shape[-2] != expected[-1]:
-        raise ValueError(
-            f"coefficient lengths {got} (approx {coeffs.approx.shape[-2]}) do not match a "
-            f"signal of length {length} with {levels} levels (expected {expected})"
+        raise TypeError(
+            "coeffs must be Coeffs (from analyze with a wavelet name) or RedundantCoeffs "
+            f"(from analyze with params), got {type(coeffs).__name__}"
         )
-    shape = coeffs.approx.shape[:-2] + (length, coeffs.approx.shape[-1])
-    if _use_pallas(kernel, scheme, shape, levels, coeffs.approx.dtype, mode):
+    if isinstance(wavelet, (RedundantParams, FixedRedundantParams)):
+        raise TypeError(
+            f"coeffs are classical Coeffs of {coeffs.wavelet!r}, which redundant params cannot "
+            "synthesize: drop the params (synthesize reads the wavelet from the coefficients)"
+        )
+    if wavelet is not None:
+        _scheme(wavelet)
+    if mode is not None and mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {MODES}")
+    _agree("wavelet", wavelet, coeffs.wavelet)
+    _agree("mode", mode, coeffs.mode)
+    _agree("length", None if length is None else _int_arg("length", length), coeffs.length)
+    scheme = _scheme(coeffs.wavelet)
+    lengths = _check_classical_coeffs(coeffs, scheme)
+    approx = coeffs.approx
+    shape = approx.shape[:-2] + (coeffs.length, approx.shape[-1])
+    if _use_pallas(kernel, scheme, shape, coeffs.levels, approx.dtype, coeffs.mode):
         interpret = jax.default_backend() == "cpu"
         return lifting_kernels.synthesize(
-            coeffs.approx, tuple(coeffs.details), _kernel_spec(scheme), interpret
+            approx, coeffs.details, _kernel_spec(scheme), interpret
         )
-    return _synthesize_classical(coeffs, wavelet, mode, lengths)
+    return _synthesize_classical(approx, coeffs.details, coeffs.wavelet, coeffs.mode, lengths)
+
+
+def _synthesize_redundant_checked(
+    coeffs: RedundantCoeffs, params: Any, mode: Any, length: Any, kernel: str
+) -> jax.Array:
+    if mode is not None or length is not None:
+        raise ValueError(
+            "mode and length apply to classical Coeffs; RedundantCoeffs keep every stream at "
+            "the signal's length: drop them"
+        )
+    _check_kernel_redundant(kernel)
+    if params is None:
+        if coeffs.lifting == "learned":
+            raise ValueError(
+                "coeffs come from a learned redundant lifting: pass its params, "
+                "synthesize(coeffs, params)"
+            )
+        params = fixed(coeffs.lifting, coeffs.levels, dilations=coeffs.dilations)
+    if not isinstance(params, (RedundantParams, FixedRedundantParams)):
+        raise TypeError(
+            "RedundantCoeffs are synthesized with the params that analyzed them "
+            f"(RedundantParams or FixedRedundantParams), got {params!r}"
+        )
+    kind, causal = _lifting_of(params)
+    ours = (kind, params.dilations, causal)
+    theirs = (coeffs.lifting, coeffs.dilations, coeffs.causal)
+    if ours != theirs:
+        raise ValueError(
+            f"params ({_describe(*ours)}) are not the lifting that made coeffs "
+            f"({_describe(*theirs)}): pass the params given to analyze"
+        )
+    _check_redundant_coeffs(coeffs, _check_params(params))
+    return _synthesize_redundant(coeffs.smooth, coeffs.details, params)
+
+
+def _one_band_each(coeffs: Coeffs | RedundantCoeffs) -> list[Coeffs | RedundantCoeffs]:
+    """Copies of `coeffs` that keep one band each (details finest first, then the
+    approximation / smooth stream) and zero every other array."""
+    zero = jax.tree.map(jnp.zeros_like, coeffs)
+    top = "approx" if isinstance(coeffs, Coeffs) else "smooth"
+    out = []
+    for level in range(coeffs.levels):
+        details = list(zero.details)
+        details[level] = coeffs.details[level]
+        out.append(zero.replace(details=tuple(details)))
+    out.append(zero.replace(**{top: getattr(coeffs, top)}))
+    return out
+
+
+def mra(
+    x: jax.Array,
+    wavelet: str | Params = "db2",
+    *,
+    levels: int | None = None,
+    mode: Mode | None = None,
+    kernel: Kernel = "auto",
+) -> jax.Array:
+    """Multiresolution analysis: `x` (..., T, C) -> bands (levels + 1, ..., T, C).
+
+    ``bands[l]`` (l < levels) is the synthesis of level l+1's detail alone (every other
+    coefficient zero), finest first; ``bands[levels]`` that of the approximation (classical)
+    or smooth stream (redundant) alone. Arguments as in `analyze`. Synthesis is linear in the
+    coefficients (the redundant P/U are convolutions without bias), so ``bands.sum(0)``
+    equals `x` to float rounding, for every transform. Classical periodization equals
+    ``pywt.mra(x, w, level, axis=-2, transform="dwt", mode="periodization")`` reversed
+    (coarsest first there) with w = "haar", "db2", "bior2.2" (our "cdf53") or "bior4.4"
+    ("cdf97").
+    """
+    coeffs = analyze(x, wavelet, levels=levels, mode=mode, kernel=kernel)
+    params = wavelet if isinstance(coeffs, RedundantCoeffs) else None
+    return jnp.stack([synthesize(c, params, kernel=kernel) for c in _one_band_each(coeffs)])
 
 
 __all__ = [
@@ -753,6 +1114,7 @@ __all__ = [
     "FixedLevel",
     "FixedRedundantParams",
     "KERNELS",
+    "LIFTINGS",
     "LiftingScheme",
     "MODES",
     "RedundantCoeffs",
@@ -766,9 +1128,8 @@ __all__ = [
     "fixed_level_analyze",
     "fixed_level_synthesize",
     "init",
+    "mra",
     "pywt_convention",
     "synthesize",
     "valid_lengths",
 ]
-
-
