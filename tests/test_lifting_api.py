@@ -1,5 +1,5 @@
 """wpjax.lifting as a user calls it: coefficients that record their transform, arguments and
-coefficient arrays that are checked, `mra` against PyWavelets."""
+coefficient arrays that are checked, `mra` against PyWavelets, and the band plot."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import pywt
 
-from wpjax import lifting
+from wpjax import lifting, viz
 
 RNG = np.random.default_rng(11)
 WAVELETS = sorted(lifting.WAVELETS)
@@ -269,3 +269,29 @@ def test_constant_dilation_bands_do_not_split_octaves():
     assert np.abs(haar - haar[:, ::-1]).max() > 0.1
     centroids = _centroids(haar)  # finest detail first, smooth last
     assert np.all(np.diff(centroids) < -3.0), centroids
+
+
+# ------------------------------------------------------------------ plot
+
+
+def test_plot_bands_draws_the_sequence_and_each_band(tmp_path):
+    x = jnp.cumsum(signal(64, 3), axis=0)
+    bands = lifting.mra(x, "haar", levels=3)
+    fig = viz.plot_bands(x, bands, channels=(0, 2), channel_names=("x", "z"),
+                         path=tmp_path / "bands.png", title="Haar")
+    assert (tmp_path / "bands.png").stat().st_size > 1000
+    axes = fig.get_axes()
+    assert [ax.get_title() for ax in axes] == ["x", "z"]
+    lines = axes[1].get_lines()
+    assert [ln.get_label() for ln in lines] == ["sequence", "f-1", "f-2", "f-3", "f-4"]
+    np.testing.assert_allclose(lines[0].get_ydata(), x[:, 2])
+    np.testing.assert_allclose(lines[4].get_ydata(), bands[3, :, 2])
+    assert lines[0].get_color() == "#1f77b4"
+    rows = viz.plot_bands(x, bands, rows=True, labels=["d1", "d2", "d3", "a3"])
+    assert len(rows.get_axes()) == 5 * 3
+    with pytest.raises(ValueError, match=r"bands must have shape \(bands, time, channels\)"):
+        viz.plot_bands(x, bands[:, :32])
+    with pytest.raises(ValueError, match=r"channels must be indices in \[0, 3\)"):
+        viz.plot_bands(x, bands, channels=(3,))
+    with pytest.raises(ValueError, match="labels must name the 4 bands"):
+        viz.plot_bands(x, bands, labels=["a"])
