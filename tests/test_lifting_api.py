@@ -1,6 +1,9 @@
 """wpjax.lifting as a user calls it: coefficients that record their transform, arguments and
 coefficient arrays that are checked, `mra` against PyWavelets, and the band plot."""
 
+import re
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -295,3 +298,45 @@ def test_plot_bands_draws_the_sequence_and_each_band(tmp_path):
         viz.plot_bands(x, bands, channels=(3,))
     with pytest.raises(ValueError, match="labels must name the 4 bands"):
         viz.plot_bands(x, bands, labels=["a"])
+
+
+# ------------------------------------------------------------------ docs/lifting.md
+
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "lifting.md"
+MEASUREMENT = "T, LEVELS = 256, 3"  # first line of the page's centroid script
+
+
+def _doc_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
+
+
+def test_the_python_blocks_of_docs_lifting_run_as_written(tmp_path, monkeypatch):
+    """Every ```python block of docs/lifting.md, in order, in one namespace (the centroid
+    script, which takes longer, is the slow test below)."""
+    blocks = [b for b in _doc_blocks() if not b.startswith(MEASUREMENT)]
+    assert len(blocks) >= 4
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, str(DOC), "exec"), namespace)  # noqa: S102 - the doc's own code
+    assert (tmp_path / "bands.png").stat().st_size > 1000
+    assert namespace["c"].lifting == "haar"  # the fixed block ran last
+
+
+@pytest.mark.slow
+def test_docs_lifting_centroid_table_is_what_its_script_prints(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for block in _doc_blocks():
+        exec(compile(block, str(DOC), "exec"), namespace)  # noqa: S102 - the doc's own code
+    printed = {}
+    for line in capsys.readouterr().out.splitlines():
+        name, rest = line.split(" centroids ")
+        printed[name.strip()] = [float(v) for v in rest.split("]")[0].strip(" [").split()]
+    table = {}
+    for row in re.findall(r"^\| ([^|]+?) \| ([\d. /]+) \|", DOC.read_text(), flags=re.M):
+        table[row[0].replace(" (3 levels)", "")] = [float(v) for v in row[1].split(" / ")]
+    assert len(printed) == 8 and set(printed) <= set(table), (printed, table)
+    for name, values in printed.items():
+        np.testing.assert_allclose(values, table[name], atol=0.15, err_msg=name)

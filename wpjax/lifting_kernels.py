@@ -72,7 +72,7 @@ _DTYPES = (jnp.float32, jnp.bfloat16, jnp.float16)
 # Halo kernels: samples per run (longer runs recompute less halo but compile much longer), and
 # lanes (runs x channels) per row of a program, two per thread at _HALO_WARPS warps. Timed on
 # an H200 for a 4-level db2 of (1024, 4096, 64) float32 against runs of 16-128 samples, 64-512
-# lanes and 2-8 warps (BENCHMARKS.md, "GPU session 7").
+# lanes and 2-8 warps (BENCHMARKS.md, "Lifting transforms").
 HALO_RUN = 64
 HALO_LANES = 256
 _HALO_WARPS = 4
