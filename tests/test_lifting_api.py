@@ -30,8 +30,8 @@ def max_err(a, b) -> float:
 @pytest.mark.parametrize("wavelet,mode", [("haar", "periodization"), ("db2", "causal"),
                                            ("cdf53", "periodization"), ("cdf97", "causal")])
 def test_synthesize_needs_nothing_but_the_coefficients(wavelet, mode):
-    """`synthesize(analyze(x, "haar", levels=3))` used to synthesize with db2 (max error 1.5):
-    the coefficients now carry wavelet, mode and length."""
+    """`synthesize(analyze(x, "haar", levels=3))` inverts Haar, not a default wavelet (db2
+    gives a max error of 1.5): the coefficients carry wavelet, mode and length."""
     n = 24 if mode == "periodization" else 37  # shapes of test_lifting's reconstruction tests
     x = signal(3, n, 2)
     c = lifting.analyze(x, wavelet, levels=3, mode=mode)
@@ -147,8 +147,8 @@ def test_hand_built_coeffs_are_checked_against_their_record():
 
 @pytest.mark.parametrize("kernel", ["xla", "pallas"])
 def test_channel_batch_or_dtype_mismatch_between_coefficient_arrays_is_named(kernel):
-    """A detail with one channel used to broadcast silently against two; one with another
-    batch gave a raw broadcasting error."""
+    """A detail with one channel must not broadcast against two, nor one with another batch
+    end in a broadcasting error from inside the transform."""
     c = lifting.analyze(signal(4, 32, 2), "haar", levels=2)
     fewer_channels = c.replace(details=(c.details[0][..., :1], c.details[1]))
     with pytest.raises(ValueError, match=r"coeffs.details\[0\] \(level 1\) must have shape "
@@ -196,7 +196,7 @@ def test_redundant_coeffs_record_their_lifting():
         lifting.synthesize(r)
     with pytest.raises(ValueError, match=r"params \(lifting='haar', dilations=\(2, 2\), "
                        r"causal=True\) are not the lifting that made coeffs \(lifting='learned'"):
-        lifting.synthesize(r, lifting.fixed("haar", 2))  # used to run and return garbage
+        lifting.synthesize(r, lifting.fixed("haar", 2))  # would run, and return garbage
     with pytest.raises(ValueError, match=r"dilations=\(1, 2\)"):
         lifting.synthesize(r, lifting.init(jax.random.key(0), 2, 2, dilations="exponential"))
     with pytest.raises(ValueError, match="causal=False"):
