@@ -30,8 +30,8 @@ def max_err(a, b) -> float:
 @pytest.mark.parametrize("wavelet,mode", [("haar", "periodization"), ("db2", "causal"),
                                            ("cdf53", "periodization"), ("cdf97", "causal")])
 def test_synthesize_needs_nothing_but_the_coefficients(wavelet, mode):
-    """`synthesize(analyze(x, "haar", levels=3))` inverts Haar, not a default wavelet (db2
-    gives a max error of 1.5): the coefficients carry wavelet, mode and length."""
+    """`synthesize(analyze(x, "haar", levels=3))` inverts Haar, not a default wavelet (db2,
+    with errors the size of the signal): the coefficients carry wavelet, mode and length."""
     n = 24 if mode == "periodization" else 37  # shapes of test_lifting's reconstruction tests
     x = signal(3, n, 2)
     c = lifting.analyze(x, wavelet, levels=3, mode=mode)
