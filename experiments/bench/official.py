@@ -1,8 +1,8 @@
 """Train-step throughput (samples/s) of the official PyTorch code, optionally next to wpjax.
 
-    python -m experiments.bench_torch                         # eager + torch.compile, paper configs
-    python -m experiments.bench_torch --also-wpjax            # + bench_train's cases, same process
-    python -m experiments.bench_torch --quick --device cpu --impls eager   # tiny CPU check
+    python -m experiments.bench.official                 # eager + torch.compile, paper configs
+    python -m experiments.bench.official --also-wpjax    # + bench.train's cases, same process
+    python -m experiments.bench.official --quick --device cpu --impls eager   # tiny CPU check
 
 The networks are the official classes, imported at run time from the git-ignored folder
 `.official/` (never copied into this repository; docs/performance.md says how to fill it):
@@ -53,7 +53,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 OFFICIAL = REPO / ".official"
 WAVELET_REPO = "hhuang-code/Wavelet_Policy"
 DP_REPO = "real-stanford/diffusion_policy"
@@ -545,7 +545,7 @@ def run_wpjax(args: argparse.Namespace, on_row: Callable[[dict], None] | None = 
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # share the GPU with torch
     import jax
 
-    from experiments import bench_train as bt
+    from experiments.bench import train as bt
 
     d = jax.devices()[0]
     jdev = f"{d.platform}:{getattr(d, 'device_kind', '')}"
@@ -581,7 +581,7 @@ def run_wpjax(args: argparse.Namespace, on_row: Callable[[dict], None] | None = 
 def run_wpjax_subprocess(args: argparse.Namespace) -> tuple[list[dict], str]:
     """The same, in a child process (when JAX and torch don't share one process well)."""
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "experiments.bench_torch", "--wpjax-only", "--out", tmp,
+        cmd = [sys.executable, "-m", "experiments.bench.official", "--wpjax-only", "--out", tmp,
                "--bet-batches", *map(str, args.bet_batches), "--dp-batch", str(args.dp_batch),
                "--wpjax-chunk", str(args.wpjax_chunk), "--wpjax-repeats", str(args.wpjax_repeats)]
         if args.quick:

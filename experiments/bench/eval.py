@@ -1,7 +1,7 @@
 """Push-T evaluation throughput: MJX env steps/s with and without a diffusion policy in the loop.
 
-    python -m experiments.bench_eval                              # 1024 / 4096 / 16384 envs
-    python -m experiments.bench_eval --n-envs 64 256 --quick      # small CPU check
+    python -m experiments.bench.eval                              # 1024 / 4096 / 16384 envs
+    python -m experiments.bench.eval --n-envs 64 256 --quick      # small CPU check
 
 For each number of parallel envs: env steps/s of the bare env (vmapped `step` under
 `lax.scan`), and of the full evaluation program (`wpjax.evaluate`, policy called every
@@ -35,7 +35,7 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
-from experiments.bench_train import synthetic_dataset
+from experiments.bench.train import synthetic_dataset
 from experiments.common import (
     benchmark_main,
     numerics_flags,

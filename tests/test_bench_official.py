@@ -30,7 +30,7 @@ def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("module", ["experiments.bench_torch", "experiments.bench_pusht_original"])
+@pytest.mark.parametrize("module", ["experiments.bench.official", "experiments.bench.original_env"])
 def test_help(module: str) -> None:
     r = _run("-m", module, "--help")
     assert r.returncode == 0, r.stderr
@@ -39,19 +39,19 @@ def test_help(module: str) -> None:
 
 def test_bench_torch_imports_without_torch() -> None:
     code = ("import sys; sys.modules['torch'] = None\n"
-            "import experiments.bench_torch as b\n"
+            "import experiments.bench.official as b\n"
             "assert b.torch is None\n"
             "b.parser().parse_args(['--help'])\n")
     r = _run("-c", code)
     assert r.returncode == 0, r.stderr
     assert "--also-wpjax" in r.stdout
     r = _run("-c", "import sys; sys.modules['torch'] = None\n"
-                   "import experiments.bench_torch as b; b.main(['--quick'])")
+                   "import experiments.bench.official as b; b.main(['--quick'])")
     assert r.returncode != 0 and "PyTorch is not importable" in r.stderr
 
 
 def test_bench_torch_markdown_ratios() -> None:
-    from experiments.bench_torch import to_markdown
+    from experiments.bench.official import to_markdown
 
     rows = [
         {"group": "BeT kitchen", "name": "MinGPT", "impl": "torch-eager", "batch": 64,
@@ -76,7 +76,7 @@ def test_bench_torch_markdown_ratios() -> None:
 
 @pytest.mark.skipif(not HAS_TORCH, reason="torch not installed (optional: pip install torch)")
 def test_ddpm_standin_matches_wpjax_schedule() -> None:
-    from experiments.bench_torch import _DDPMStandIn
+    from experiments.bench.official import _DDPMStandIn
     from wpjax.algos.diffusion import squaredcos_cap_v2
 
     ours = np.cumprod(1.0 - squaredcos_cap_v2(100))
@@ -87,7 +87,7 @@ def test_ddpm_standin_matches_wpjax_schedule() -> None:
 @pytest.mark.skipif(not HAS_OFFICIAL, reason=".official/ (git-ignored official code) not "
                     "present; see docs/performance.md")
 def test_bench_torch_tiny_run(tmp_path: Path) -> None:
-    r = _run("-m", "experiments.bench_torch", "--quick", "--device", "cpu", "--impls", "eager",
+    r = _run("-m", "experiments.bench.official", "--quick", "--device", "cpu", "--impls", "eager",
              "--steps", "2", "--warmup", "1", "--threads", "1", "--out", str(tmp_path))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads((tmp_path / "bench_torch.json").read_text())
@@ -100,7 +100,7 @@ def test_bench_torch_tiny_run(tmp_path: Path) -> None:
 
 
 def test_heuristic_policy_is_deterministic_and_in_bounds() -> None:
-    from experiments.bench_pusht_original import heuristic_action
+    from experiments.bench.original_env import heuristic_action
 
     obs = np.array([100.0, 400.0, 300.0, 300.0, 0.3])
     a = heuristic_action(obs, "state")
@@ -113,7 +113,7 @@ def test_heuristic_policy_is_deterministic_and_in_bounds() -> None:
 @pytest.mark.skipif(not HAS_PUSHT, reason="gym-pusht not installed (optional: pip install "
                     "gym-pusht)")
 def test_bench_pusht_original_tiny_run(tmp_path: Path) -> None:
-    r = _run("-m", "experiments.bench_pusht_original", "--processes", "1", "--episodes", "1",
+    r = _run("-m", "experiments.bench.original_env", "--processes", "1", "--episodes", "1",
              "--out", str(tmp_path))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads((tmp_path / "bench_pusht_original.json").read_text())
@@ -125,7 +125,7 @@ def test_bench_pusht_original_tiny_run(tmp_path: Path) -> None:
 @pytest.mark.skipif(not HAS_PUSHT, reason="gym-pusht not installed (optional: pip install "
                     "gym-pusht)")
 def test_bench_pusht_original_with_dp_policy_in_the_loop(tmp_path: Path) -> None:
-    r = _run("-m", "experiments.bench_pusht_original", "--policies", "--dp-samplers", "ddim-2",
+    r = _run("-m", "experiments.bench.original_env", "--policies", "--dp-samplers", "ddim-2",
              "--dp-envs", "2", "--dp-steps", "8", "--dp-quick", "--out", str(tmp_path))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     (row,) = json.loads((tmp_path / "bench_pusht_original.json").read_text())["rows"]
@@ -147,7 +147,7 @@ def test_bench_torch_merges_bench_train_json(tmp_path: Path) -> None:
     (tmp_path / "a.json").write_text(json.dumps(torch_json))
     (tmp_path / "b.json").write_text(json.dumps(train_json))
     out = tmp_path / "merged"
-    r = _run("-m", "experiments.bench_torch", "--merge", str(tmp_path / "a.json"),
+    r = _run("-m", "experiments.bench.official", "--merge", str(tmp_path / "a.json"),
              str(tmp_path / "b.json"), "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "| BeT kitchen | MinGPT | 64 | torch-eager | 6400 | 32000 | 5.00x |" in r.stdout

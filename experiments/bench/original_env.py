@@ -1,7 +1,7 @@
 """Original Push-T env (PyPI gym-pusht, pymunk) throughput: CPU processes stepping a fixed policy.
 
-    python -m experiments.bench_pusht_original                          # one process per core
-    python -m experiments.bench_pusht_original --processes 1 2 --episodes 2   # quick check
+    python -m experiments.bench.original_env                          # one process per core
+    python -m experiments.bench.original_env --processes 1 2 --episodes 2   # quick check
 
 Each process builds `gym.make("gym_pusht/PushT-v0", obs_type=...)` (300-step time limit,
 success ends an episode), waits at a barrier, then runs `--episodes` episodes with the
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> dict:
     extras = [x for x in (numerics["precision"], numerics["dtype"]) if x] + sampling_words(
         **{k: v for k, v in numerics.items() if k not in ("precision", "dtype")})
     for sampler, steps in args.dp_samplers:
-        from experiments.bench_eval import DP_TRUNKS, dp_policy  # jax only for DP rows
+        from experiments.bench.eval import DP_TRUNKS, dp_policy  # jax only for DP rows
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, trunk=args.trunk,
                                    **numerics)

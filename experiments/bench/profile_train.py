@@ -1,8 +1,8 @@
 """Where a train step's device time goes: a kernel-time profile of bench_train's cases.
 
-    python -m experiments.profile_train                        # all four, paper configs
-    python -m experiments.profile_train --only WaveletNet DP-Wavelet --depth 4
-    python -m experiments.profile_train --quick --chunk 2      # tiny CPU check
+    python -m experiments.bench.profile_train                        # all four, paper configs
+    python -m experiments.bench.profile_train --only WaveletNet DP-Wavelet --depth 4
+    python -m experiments.bench.profile_train --quick --chunk 2      # tiny CPU check
 
 For each case the engine's vmapped, scanned `train_chunk` (one seed, as in `bench_train`) is
 compiled once, warmed up, then run under `jax.profiler.trace`. The trace's device plane
@@ -33,9 +33,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from experiments.bench_train import selected_cases, synthetic_dataset, with_conv_impl
-from experiments.common import benchmark_main
-from experiments.profiling import (
+from experiments.bench.profiling import (
     NO_COMMAND_BUFFERS,
     add_trace_flags,
     breakdown,
@@ -47,6 +45,8 @@ from experiments.profiling import (
     traced_run,
     without_command_buffers,
 )
+from experiments.bench.train import selected_cases, synthetic_dataset, with_conv_impl
+from experiments.common import benchmark_main
 from wpjax.train import make_train
 
 __all__ = ["NO_COMMAND_BUFFERS", "classify", "op_names", "without_command_buffers", "main"]

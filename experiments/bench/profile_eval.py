@@ -1,13 +1,13 @@
 """Where an evaluation rollout's device time goes: policy sampling vs the MJX env step.
 
-    python -m experiments.profile_eval                        # DP-T DDIM-10, 16,384 envs
-    python -m experiments.profile_eval --n-envs 4096 --samplers ddim-10 ddpm-100
-    python -m experiments.profile_eval --quick --n-envs 8 --steps 8   # tiny CPU check
+    python -m experiments.bench.profile_eval                        # DP-T DDIM-10, 16,384 envs
+    python -m experiments.bench.profile_eval --n-envs 4096 --samplers ddim-10 ddpm-100
+    python -m experiments.bench.profile_eval --quick --n-envs 8 --steps 8   # tiny CPU check
 
 For each (envs, sampler) the program `bench_eval` times (`wpjax.evaluate.make_rollout`: Push-T
 with DP-T, or with `--trunk dp-wavelet` DP-Wavelet, at the paper's size in the loop, policy
 called every 8 control steps) is compiled,
-warmed up, then run once under `jax.profiler.trace` (`experiments.profiling` says how kernels
+warmed up, then run once under `jax.profiler.trace` (`experiments.bench.profiling` says how kernels
 are attributed). The rollout runs its policy calls under the name scope `policy` and its env
 steps under `env`; reset and bookkeeping are "other". Kernel time is summed:
 
@@ -33,16 +33,8 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
-from experiments.bench_eval import dp_label, dp_policy
-from experiments.common import (
-    benchmark_main,
-    numerics_flags,
-    numerics_label_of,
-    sampler_arg,
-    sampling_numerics,
-    trunk_flag,
-)
-from experiments.profiling import (
+from experiments.bench.eval import dp_label, dp_policy
+from experiments.bench.profiling import (
     add_trace_flags,
     breakdown,
     keep_command_buffers,
@@ -51,6 +43,14 @@ from experiments.profiling import (
     row_markdown,
     step_row,
     traced_run,
+)
+from experiments.common import (
+    benchmark_main,
+    numerics_flags,
+    numerics_label_of,
+    sampler_arg,
+    sampling_numerics,
+    trunk_flag,
 )
 from wpjax.evaluate import make_rollout
 

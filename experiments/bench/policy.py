@@ -1,7 +1,7 @@
 """Diffusion-policy call time against batch size: the latency of one policy call.
 
-    python -m experiments.bench_policy                                 # DP-T, DDIM-10
-    python -m experiments.bench_policy --batch 1 16 --quick --repeats 3   # small CPU check
+    python -m experiments.bench.policy                                 # DP-T, DDIM-10
+    python -m experiments.bench.policy --batch 1 16 --quick --repeats 3   # small CPU check
 
 One policy call is `vmap(policy.act)` over `--batch` observation histories (Push-T's 20-d
 keypoint observations, 2 steps), jitted on JAX's default device: the whole sampler (DDIM or
@@ -29,7 +29,7 @@ interleaved rounds, so that a drift in the device's speed falls on all sets alik
 row reports the largest change of its actions from the first set's (same inputs and keys),
 since some options change the numerics.
 
-    python -m experiments.bench_policy --batch 8192 --attn-impl einsum --rounds 3 \
+    python -m experiments.bench.policy --batch 8192 --attn-impl einsum --rounds 3 \
         --xla-options default xla_gpu_enable_cublaslt=true xla_gpu_triton_gemm_any=true
 """
 
@@ -45,7 +45,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from experiments.bench_eval import dp_label, dp_policy
+from experiments.bench.eval import dp_label, dp_policy
 from experiments.common import (
     benchmark_main,
     numerics_flags,

@@ -1,7 +1,7 @@
 """Train-step throughput (samples/s) of the wavelet trunks against their baselines, same run.
 
-    python -m experiments.bench_train                   # all four, paper configs
-    python -m experiments.bench_train --quick           # tiny configs (CI smoke test)
+    python -m experiments.bench.train                   # all four, paper configs
+    python -m experiments.bench.train --quick           # tiny configs (CI smoke test)
 
 Configs (paper scale, REFERENCE.md sections 3 and 5):
   * BeT kitchen: MinGPT 6 layers / 6 heads / 120 embd vs WaveletNet 4 levels / 120 embd /

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import profile_train as pt
+from experiments.bench import profile_train as pt
 
 
 @pytest.mark.parametrize(

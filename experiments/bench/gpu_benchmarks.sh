@@ -2,7 +2,7 @@
 # Issue 6's GPU benchmarks in one command, in priority order, each under its own time limit so
 # that one slow or failing part cannot take the others' results with it.
 #
-#   bash experiments/gpu_benchmarks.sh OUT_DIR [PROCESSES]
+#   bash experiments/bench/gpu_benchmarks.sh OUT_DIR [PROCESSES]
 #
 # Writes OUT_DIR/{convimpl-s1,convimpl-s3,torch,eval,eval-bf16,eval-bf16-tanh,
 # eval-bf16-tanh-full,eval-bf16-tanh-library,eval-bf16-tanh-nocache,prof-eval,orig,origdp,lift,
@@ -69,7 +69,7 @@ if wanted convimpl; then
     for c in "DP-Wavelet conv" "DP-Wavelet matmul" "WaveletNet conv" "WaveletNet matmul" \
              "DP-T conv" "MinGPT conv"; do
       set -- $c
-      XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 timeout 330 python -m experiments.bench_train \
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 timeout 330 python -m experiments.bench.train \
         "${q[@]}" --only "$1" --seeds "$s" --conv-impl "$2" --compile-only \
         > "$out/log-warm-$1-$2-s$s.txt" 2>&1 &
     done
@@ -77,7 +77,7 @@ if wanted convimpl; then
   wait
   echo "== convimpl warm-up: $((SECONDS - t0)) s"
   for s in 1 3; do
-    step "convimpl-s$s" 120 python -m experiments.bench_train "${q[@]}" --seeds "$s" \
+    step "convimpl-s$s" 120 python -m experiments.bench.train "${q[@]}" --seeds "$s" \
       --conv-impl conv matmul --out "$out/convimpl-s$s"
   done
 else
@@ -85,101 +85,101 @@ else
 fi
 # 1. train step: official PyTorch (eager, TF32 on: JAX's float32 matmul default on Hopper)
 #    and wpjax, same process, same batches
-step torch 260 python -m experiments.bench_torch "${q[@]}" "${dev[@]}" --impls eager --tf32 \
+step torch 260 python -m experiments.bench.official "${q[@]}" "${dev[@]}" --impls eager --tf32 \
   --steps 50 --warmup 10 --also-wpjax --wpjax-chunk 20 --wpjax-repeats 3 --out "$out/torch"
 # 2. MJX Push-T eval throughput, DP-T paper size in the loop
-step eval 140 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
+step eval 140 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
   --repeats 2 --out "$out/eval"
 # 2a. the same policy sampling in bf16 (DiffusionConfig.inference_dtype), and 4x more envs;
 #     BF the DDIM-10 bf16 program, G the same with GELU's tanh form (evalgelu's, the A/Bs' base)
 BF=(--samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16)
 G=("${BF[@]}" --gelu tanh)
-step evalbf 200 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[-1]}" "$big" \
+step evalbf 200 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[-1]}" "$big" \
   "${BF[@]}" --out "$out/eval-bf16"
 # bf16 with GELU's tanh form (DiffusionConfig.inference_gelu), the fastest DP-T program so far
-step evalgelu 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+step evalgelu 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
   "${G[@]}" --out "$out/eval-bf16-tanh"
 # the A/B of sampling DP-T on the 9 tokens its executed actions depend on (the default,
 # DiffusionConfig.inference_truncate) against all 16, as DP (--full-horizon)
-step evalfull 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+step evalfull 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
   "${G[@]}" --full-horizon --out "$out/eval-bf16-tanh-full"
 # the A/B of MJX's 5x5 factorisations as fused arithmetic (wpjax.linalg, PushT's default on a
 # GPU; evalgelu) against JAX's cuSOLVER / cuBLAS calls (--library-linalg)
-step evallinalg 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+step evallinalg 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
   "${G[@]}" --library-linalg --out "$out/eval-bf16-tanh-library"
 # the A/B of encoding DP-T's observation tokens once per policy call (the default,
 # DiffusionConfig.inference_cache_condition) against at every denoising step
-step evalcache 150 python -m experiments.bench_eval "${q[@]}" --n-envs "$big" \
+step evalcache 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
   "${G[@]}" --no-condition-cache --out "$out/eval-bf16-tanh-nocache"
 # 2b. where the eval program's time goes (policy sampling vs env step; command buffers off)
-step profeval 120 python -m experiments.profile_eval "${q[@]}" --n-envs "${envs[-1]}" \
+step profeval 120 python -m experiments.bench.profile_eval "${q[@]}" --n-envs "${envs[-1]}" \
   --steps 16 --out "$out/prof-eval"
 # 3. the original Push-T (pymunk) in CPU processes
-step orig 75 python -m experiments.bench_pusht_original --processes 1 "$procs" --episodes "$eps" \
+step orig 75 python -m experiments.bench.original_env --processes 1 "$procs" --episodes "$eps" \
   --out "$out/orig"
 # 3b. the original Push-T in an AsyncVectorEnv with the same DP-T (DDIM-10, DDPM-100) in the loop
-step origdp 90 python -m experiments.bench_pusht_original --policies --dp-samplers ddim-10 ddpm-100 \
+step origdp 90 python -m experiments.bench.original_env --policies --dp-samplers ddim-10 ddpm-100 \
   --dp-envs "$procs" --dp-steps "$dps" "${dpq[@]}" --out "$out/origdp"
 # 4. lifting bandwidth at 1 GiB, 20 chained round trips per timed call (a device-side loop, so
 #    host dispatch drops out), with jaxwt as a baseline where its wheel is carried; the db2
 #    halo kernels compile for about 30 s (the whole part took 72 s on an H200)
-step lift 150 python -m experiments.bench_lifting --no-pywt "${lift[@]}" \
+step lift 150 python -m experiments.bench.lifting --no-pywt "${lift[@]}" \
   --channels 64 --repeats 5 --loop 20 --wavelets haar db2 --out "$out/lift"
 # 5. where the wavelet trunks' step time goes (compiles anew, command buffers off: ~100 s for
 #    WaveletNet, ~210 s for DP-Wavelet)
-step prof 400 python -m experiments.profile_train "${q[@]}" --only MinGPT DP-T WaveletNet DP-Wavelet \
+step prof 400 python -m experiments.bench.profile_train "${q[@]}" --only MinGPT DP-T WaveletNet DP-Wavelet \
   --depth 3 --out "$out/prof"
 # 6. the env with all 34 contact rows in its solve (the A/B of envs.pusht.MAX_CONTACTS)
-step evalc 140 python -m experiments.bench_eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
+step evalc 140 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
   --repeats 2 --samplers ddim-10 --max-contacts all --out "$out/eval-all-contacts"
 # 7. official PyTorch under torch.compile (its compile happens in the first step)
-step torchc 400 python -m experiments.bench_torch "${q[@]}" "${dev[@]}" --impls compile --tf32 \
+step torchc 400 python -m experiments.bench.official "${q[@]}" "${dev[@]}" --impls compile --tf32 \
   --steps 30 --warmup 5 --out "$out/torch-compile"
 # 8. the paper's own policy in the loop: DP-Wavelet (28 M params) sampling DDIM-10 in bf16 in
 #    MJX and in the original env (same processes as origdp), at 16,384 and 65,536 envs
 W=(--trunk dp-wavelet "${BF[@]}")
-step evalw 300 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
+step evalw 300 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" "$big" --out "$out/eval-dp-wavelet"
 # the A/B of DP-Wavelet sampling on the 9 tokens the executed actions depend on (the default,
 # DiffusionConfig.inference_truncate, since 2026-12-14) against all 16 (--full-horizon)
-step evalwfull 200 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
+step evalwfull 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" --full-horizon --out "$out/eval-dp-wavelet-full"
 # the A/B of DP-Wavelet's convolutions as lax.conv_general_dilated at sampling time
 # (DiffusionConfig.inference_conv_impl) against its matmul form (evalw)
-step evalwconv 200 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
+step evalwconv 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" --conv-impl conv --out "$out/eval-dp-wavelet-conv"
 # the A/B of GELU's tanh form in DP-Wavelet's feed-forwards at sampling time
 # (DiffusionConfig.inference_gelu, DPWaveletConfig.gelu) against the trained erf form (evalw)
-step evalwtanh 200 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
+step evalwtanh 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" --gelu tanh --out "$out/eval-dp-wavelet-tanh"
 # both, the fastest DP-Wavelet program measured (session 14), at both sizes
-step evalwbest 300 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
+step evalwbest 300 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" "$big" --conv-impl conv --gelu tanh --out "$out/eval-dp-wavelet-best"
 OW=(--policies --dp-samplers ddim-10 --dp-trunk dp-wavelet --dp-dtype bfloat16 --dp-envs "$procs"
     --dp-steps "$dps" "${dpq[@]}")
-step origdpw 120 python -m experiments.bench_pusht_original "${OW[@]}" --out "$out/origdp-wavelet"
-step origdpwbest 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-conv-impl conv \
+step origdpw 120 python -m experiments.bench.original_env "${OW[@]}" --out "$out/origdp-wavelet"
+step origdpwbest 120 python -m experiments.bench.original_env "${OW[@]}" --dp-conv-impl conv \
   --dp-gelu tanh --out "$out/origdp-wavelet-best"
 # which of the two made the policy slower at the original's batch of 16 (session 14: 26.5
 # against 14.9 ms per policy call with both)
-step origdpwconv 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-conv-impl conv \
+step origdpwconv 120 python -m experiments.bench.original_env "${OW[@]}" --dp-conv-impl conv \
   --out "$out/origdp-wavelet-conv"
-step origdpwtanh 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-gelu tanh \
+step origdpwtanh 120 python -m experiments.bench.original_env "${OW[@]}" --dp-gelu tanh \
   --out "$out/origdp-wavelet-tanh"
 # 9. the A/B of the attentions' form at sampling time (DiffusionConfig.inference_attn_impl):
 #    "reduce" (fused broadcast products, no transposes or batched matmuls) against the einsum
 #    form, for the two cases issue 6's eval goal is not met with: DP-Wavelet DDIM-10 (evalw is
 #    its baseline) and DP-T DDPM-100 (bf16, tanh GELU, 16,384 envs), each on both sides
-step evalwattn 200 python -m experiments.bench_eval "${q[@]}" "${W[@]}" \
+step evalwattn 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" --attn-impl reduce --out "$out/eval-dp-wavelet-reduce"
 D=(--samplers ddpm-100 --max-envs-ddpm "${envs[-1]}" --steps 48 --repeats 1 --dtype bfloat16
    --gelu tanh --n-envs "${envs[-1]}")
-step evalddpm 150 python -m experiments.bench_eval "${q[@]}" "${D[@]}" --out "$out/eval-ddpm"
-step evalddpmattn 150 python -m experiments.bench_eval "${q[@]}" "${D[@]}" --attn-impl reduce \
+step evalddpm 150 python -m experiments.bench.eval "${q[@]}" "${D[@]}" --out "$out/eval-ddpm"
+step evalddpmattn 150 python -m experiments.bench.eval "${q[@]}" "${D[@]}" --attn-impl reduce \
   --out "$out/eval-ddpm-reduce"
-step origdpwattn 120 python -m experiments.bench_pusht_original "${OW[@]}" --dp-attn-impl reduce \
+step origdpwattn 120 python -m experiments.bench.original_env "${OW[@]}" --dp-attn-impl reduce \
   --out "$out/origdp-wavelet-reduce"
-step origdpattn 120 python -m experiments.bench_pusht_original --policies \
+step origdpattn 120 python -m experiments.bench.original_env --policies \
   --dp-samplers ddim-10 ddpm-100 \
   --dp-envs "$procs" --dp-steps "$dps" "${dpq[@]}" --dp-attn-impl reduce --out "$out/origdp-reduce"
 # 10. beyond 65,536 envs: does the GPU still gain from a larger batch (16,384 to 65,536 gave
@@ -188,7 +188,7 @@ step origdpattn 120 python -m experiments.bench_pusht_original --policies \
 #     Its own memory fraction: at 262,144 envs the program's buffers take about 42 GB (XLA:CPU's
 #     buffer assignment, session 21), about the 0.5 of an H100 that the other steps get
 step evalbig 300 env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 \
-  python -m experiments.bench_eval "${q[@]}" --n-envs $((2 * big)) $((4 * big)) \
+  python -m experiments.bench.eval "${q[@]}" --n-envs $((2 * big)) $((4 * big)) \
   "${G[@]}" --out "$out/eval-big"
 # 11. one policy call's time against batch size, each attention form (where the reduce form
 #     stops paying: faster at the original's batch of 16, slower over 16,384 envs), for DP-T
@@ -196,8 +196,8 @@ step evalbig 300 env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 \
 #     reduce form is faster at batch 1 and 16, level at 128, slower from 1,024)
 pb=(--batch 1 16 128 1024 8192 --repeats 20) pq=()
 if [[ ${QUICK:-0} == 1 ]]; then pb=(--batch 1 4 --repeats 2) pq=(--quick); fi
-step policy 200 python -m experiments.bench_policy "${pq[@]}" "${pb[@]}" --out "$out/policy"
-step policyw 260 python -m experiments.bench_policy "${pq[@]}" "${pb[@]}" --trunk dp-wavelet \
+step policy 200 python -m experiments.bench.policy "${pq[@]}" "${pb[@]}" --out "$out/policy"
+step policyw 260 python -m experiments.bench.policy "${pq[@]}" "${pb[@]}" --trunk dp-wavelet \
   --dtype bfloat16 --out "$out/policy-dp-wavelet"
 # 12. XLA compiler options on one policy call over 16,384 windows, each set compiled as its own
 #     program in one process (bench_policy --xla-options): can XLA fuse more of the policy-bound
@@ -213,7 +213,7 @@ X=(default xla_gpu_enable_cublaslt=true xla_gpu_enable_cudnn_layer_norm=true
    xla_gpu_experimental_all_fusions_with_triton=true xla_gpu_exhaustive_tiling_search=true)
 xb=(--batch 16384 --repeats 3 --rounds 3)
 if [[ ${QUICK:-0} == 1 ]]; then X=(default xla_backend_optimization_level=1) xb=(--batch 4); fi
-step xlaopts 300 python -m experiments.bench_policy "${pq[@]}" "${xb[@]}" --attn-impl einsum \
+step xlaopts 300 python -m experiments.bench.policy "${pq[@]}" "${xb[@]}" --attn-impl einsum \
   --trunk dp-wavelet --dtype bfloat16 --xla-options "${X[@]}" --out "$out/xla-options-dp-wavelet"
-step xlaoptst 200 python -m experiments.bench_policy "${pq[@]}" "${xb[@]}" --attn-impl einsum \
+step xlaoptst 200 python -m experiments.bench.policy "${pq[@]}" "${xb[@]}" --attn-impl einsum \
   --dtype bfloat16 --gelu tanh --xla-options "${X[@]}" --out "$out/xla-options-dp-t"

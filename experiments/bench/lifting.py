@@ -1,8 +1,8 @@
 """Time `wpjax.lifting` analyze+synthesize against PyWavelets and jaxwt, and GPU bytes/s
 against bandwidth.
 
-    python -m experiments.bench_lifting                 # (256, 1024, 64), 4 levels, CPU + pywt
-    python -m experiments.bench_lifting --no-pywt       # e.g. on a GPU
+    python -m experiments.bench.lifting                 # (256, 1024, 64), 4 levels, CPU + pywt
+    python -m experiments.bench.lifting --no-pywt       # e.g. on a GPU
 
 The baselines time the same round trip (wavedec + waverec, same wavelet, levels, data and time
 axis) for Haar and db2, next to wpjax's periodization rows: PyWavelets (NumPy/C, on the host)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments import profile_eval as pe
-from experiments import profiling
+from experiments.bench import profile_eval as pe
+from experiments.bench import profiling
 
 _POLICY = ("jit(run)/while/body/closed_call/policy/vmap()/while/body/closed_call/"
            "TransformerForDiffusion/layer_3/self_attn/query/dot_general")

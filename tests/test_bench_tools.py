@@ -5,7 +5,11 @@ import json
 
 import pytest
 
-from experiments import bench_eval, bench_lifting, bench_policy, bench_train, common
+from experiments import common
+from experiments.bench import eval as bench_eval
+from experiments.bench import lifting as bench_lifting
+from experiments.bench import policy as bench_policy
+from experiments.bench import train as bench_train
 from wpjax.algos import diffusion
 from wpjax.lifting import CONV_IMPLS
 from wpjax.nn.blocks import ATTN_IMPLS
@@ -124,7 +128,8 @@ def test_bench_eval_precision_reaches_the_policy():
 
 
 def test_numerics_flags_reach_the_policy():
-    from experiments import bench_pusht_original, profile_eval
+    from experiments.bench import original_env as bench_pusht_original
+    from experiments.bench import profile_eval
 
     assert bench_eval.parser().parse_args([]).dtype is None
     for parser, flag in ((bench_eval.parser(), "--dtype"), (profile_eval.parser(), "--dtype"),
