@@ -484,3 +484,35 @@ def original_seed_state(seed: int) -> np.ndarray:
         ],
         dtype=np.float32,
     )
+
+
+def draw(ax: Any, state: np.ndarray) -> None:
+    """Draw one frame on a matplotlib `ax` from a 5-d state (agent x, y, block x, y, angle),
+    e.g. a frame of `rollout(record_fn=lambda s: s.info["state"])`: the goal T in green, the
+    block T in grey, the agent disc in blue, in the original's pixel frame (+y down)."""
+    from matplotlib.patches import Circle, Polygon
+
+    state = np.asarray(state)
+    if state.shape != (5,):
+        raise ValueError(f"state must have shape (5,) = (agent x, y, block x, y, angle), got "
+                         f"{state.shape}")
+
+    def t_polys(pose):
+        x, y, a = pose
+        c, s = np.cos(a), np.sin(a)
+        rot = np.array([[c, -s], [s, c]])
+        polys = []
+        for cx, cy, hw, hh in T_BOXES:
+            corners = np.array([[cx - hw, cy - hh], [cx + hw, cy - hh],
+                                [cx + hw, cy + hh], [cx - hw, cy + hh]])
+            polys.append(corners @ rot.T + np.array([x, y]))
+        return polys
+
+    for poly in t_polys(GOAL_POSE):
+        ax.add_patch(Polygon(poly, closed=True, color="#8fd18f", alpha=0.6))
+    for poly in t_polys(state[2:5]):
+        ax.add_patch(Polygon(poly, closed=True, color="#6d7b8d"))
+    ax.add_patch(Circle(state[:2], AGENT_RADIUS, color="#4169e1"))
+    ax.set_xlim(0, WINDOW)
+    ax.set_ylim(WINDOW, 0)  # +y down, as the original's pixels
+    ax.set_aspect("equal")

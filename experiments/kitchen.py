@@ -37,7 +37,8 @@ import numpy as np
 
 from envs import kitchen as K
 from envs import kitchen_expert
-from experiments import common
+from experiments import cli, plots, rundir
+from experiments.tables import Cell, Table
 from wpjax import data as wdata
 from wpjax import stats
 from wpjax.algos import bet, vqbet
@@ -217,7 +218,7 @@ def make_policy(method: str, cfg: Any):
 
 def default_data_path(n_demos: int, seed: int) -> Path:
     """Cache file of the scripted demos: runs/kitchen/demos/expert-<tag>-<n>-seed<k>.npz."""
-    return common.RUNS / "kitchen" / "demos" / f"expert-{EXPERT_TAG}-{n_demos}-seed{seed}.npz"
+    return rundir.RUNS / "kitchen" / "demos" / f"expert-{EXPERT_TAG}-{n_demos}-seed{seed}.npz"
 
 
 def demo_orders(ds: wdata.EpisodeDataset) -> list[list[int]] | None:
@@ -328,7 +329,7 @@ def evaluate_method(env: K.KitchenEnv, policy: Any, params: Any, *, n_envs: int,
 def make_tables(
     results: dict[str, dict[str, np.ndarray]], *, demo_bits: float | None, n_demos: int,
     n_envs: int, n_seeds: int, preset: str,
-) -> dict[str, common.Table]:
+) -> dict[str, Table]:
     """Tables 1 and 2 (and 5, 6 when ablation results are present) with paper reference rows."""
     base_note = (
         "MJX re-creation of the relay kitchen (primitive geoms, sphere end effector, scripted "
@@ -337,19 +338,19 @@ def make_tables(
         f"std (ddof=1) over {n_seeds} seeds, {n_envs} rollouts of 280 steps per seed."
     )
     t_note = base_note + " T_N = fraction of rollouts that completed at least N distinct tasks."
-    tables: dict[str, common.Table] = {}
+    tables: dict[str, Table] = {}
     main = [m for m in MAIN_METHODS if m in results]
     if main:
-        t1 = common.Table(
+        t1 = Table(
             title=f"Table 1 (Kitchen): P(at least N tasks), preset {preset}",
             columns=list(T_COLS), note=t_note)
         for m in main:
             t1.add(METHOD_NAMES[m], {c: results[m][c] for c in T_COLS})
         for m in main:
-            t1.add_reference(PAPER_LABEL[m], {c: common.Cell(mean=v[0], std=v[1], n=3)
+            t1.add_reference(PAPER_LABEL[m], {c: Cell(mean=v[0], std=v[1], n=3)
                                               for c, v in zip(T_COLS, PAPER_T[m])})
         tables["table1"] = t1
-        t2 = common.Table(
+        t2 = Table(
             title=f"Table 2 (Kitchen): task-sequence entropy, preset {preset}",
             columns=[ENT_COL, NATS_COL, DISTINCT_COL],
             note=base_note + " Entropy of the empirical distribution of completed-task-order "
@@ -363,12 +364,12 @@ def make_tables(
                    {ENT_COL: demo_bits, NATS_COL: demo_bits * np.log(2.0)})
         for m in main:
             mean, std = PAPER_ENTROPY[m]
-            t2.add_reference(PAPER_LABEL[m], {ENT_COL: common.Cell(mean=mean, std=std, n=3)})
+            t2.add_reference(PAPER_LABEL[m], {ENT_COL: Cell(mean=mean, std=std, n=3)})
         t2.add_reference("Demonstrations", {ENT_COL: PAPER_DEMO_ENTROPY})
         tables["table2"] = t2
     ours = "wavelet_bet" in results
     if "wavelet_noncausal" in results:
-        t5 = common.Table(
+        t5 = Table(
             title=f"Table 5 (Kitchen): causal vs non-causal convolution, preset {preset}",
             columns=list(T_COLS), note=t_note + " Non-causal: 'same'-padded P/U/P-hat/U-hat.")
         t5.add("Conv (Wavelet-BeT, non-causal)",
@@ -376,11 +377,11 @@ def make_tables(
         if ours:
             t5.add("Causal (Wavelet-BeT)", {c: results["wavelet_bet"][c] for c in T_COLS})
         for m, label in (("wavelet_noncausal", "Conv"), ("wavelet_bet", "Causal")):
-            t5.add_reference(label, {c: common.Cell(mean=v[0], std=v[1], n=3)
+            t5.add_reference(label, {c: Cell(mean=v[0], std=v[1], n=3)
                                      for c, v in zip(T_COLS, PAPER_T[m])})
         tables["table5"] = t5
     if "wavelet_haar" in results or "wavelet_db2" in results:
-        t6 = common.Table(
+        t6 = Table(
             title=f"Table 6 (Kitchen): fixed vs learnable wavelet, preset {preset}",
             columns=list(T_COLS),
             note=t_note + " Haar / DB2: fixed lifting steps in place of P/U/P-hat/U-hat; "
@@ -390,7 +391,7 @@ def make_tables(
             if m in results:
                 t6.add(label, {c: results[m][c] for c in T_COLS})
         for m in ("wavelet_haar", "wavelet_db2", "wavelet_bet"):
-            t6.add_reference(PAPER_LABEL[m], {c: common.Cell(mean=v[0], std=v[1], n=3)
+            t6.add_reference(PAPER_LABEL[m], {c: Cell(mean=v[0], std=v[1], n=3)
                                               for c, v in zip(T_COLS, PAPER_T[m])})
         tables["table6"] = t6
     return tables
@@ -427,11 +428,11 @@ def run(args: argparse.Namespace) -> Path:
     t0 = time.time()
     preset = _preset(args)
     methods = _methods(args)
-    seeds = list(range(common.check_seeds(args.seeds)))
+    seeds = list(range(cli.check_seeds(args.seeds)))
     n_envs = args.n_envs or preset.n_eval_envs
     if n_envs < 1:
         raise SystemExit(f"--n-envs must be >= 1, got {n_envs}")
-    run_dir = common.make_run_dir("kitchen", preset.name, out=args.out, resume=args.resume)
+    run_dir = rundir.make_run_dir("kitchen", preset.name, out=args.out, resume=args.resume)
     print(f"run directory: {run_dir}", flush=True)
     data_path = Path(args.data) if args.data else default_data_path(preset.n_demos,
                                                                      args.data_seed)
@@ -477,12 +478,11 @@ def run(args: argparse.Namespace) -> Path:
                  else args.max_seconds - (time.time() - t0))
         t_train = time.time() - t_train
         if not fr.finished:
-            common.save_json(run_dir / "status.json", {"finished": False, "method": method,
-                                                        "step": fr.step,
-                                                        "steps": train_cfg.steps})
+            rundir.save_status(run_dir, finished=False, method=method, step=fr.step,
+                               steps=train_cfg.steps)
             print(f"{method}: stopped at step {fr.step}/{train_cfg.steps} (time budget); "
                   f"rerun with --resume --out {run_dir} to continue", flush=True)
-            common.finish(run_dir, t0=t0)
+            rundir.finish(run_dir, t0=t0)
             return run_dir
         params = fr.trainer.eval_params(fr.states)
         print(f"evaluating {METHOD_NAMES[method]} on {n_envs} envs x {len(seeds)} seeds ...",
@@ -512,8 +512,8 @@ def run(args: argparse.Namespace) -> Path:
         for i, s in enumerate(seeds):
             rows.append({"method": m, "seed": s,
                          **{k: float(v[i]) for k, v in results[m].items()}})
-    common.save_csv(run_dir / "results.csv", rows)
-    common.save_json(run_dir / "results.json", {
+    rundir.save_csv(run_dir / "results.csv", rows)
+    rundir.save_json(run_dir / "results.json", {
         "env": "MJX kitchen re-creation (envs/kitchen.py), not the Franka kitchen",
         "preset": preset.name, "seeds": seeds, "n_envs": n_envs, "methods": methods,
         "entropy_base": "bits (log2), as BeT's compute_task_entropy",
@@ -526,10 +526,10 @@ def run(args: argparse.Namespace) -> Path:
                       K.order_string(o) for o in orders_demo).most_common(preset.top_k)},
         "paper_reference": {"T": PAPER_T, "entropy_bits": PAPER_ENTROPY,
                             "demo_entropy_bits": PAPER_DEMO_ENTROPY},
-        "run": common.run_info(t0),
+        "run": rundir.run_info(t0),
     })
-    common.save_json(run_dir / "status.json", {"finished": True})
-    common.finish(run_dir, t0=t0)
+    rundir.save_status(run_dir, finished=True)
+    rundir.finish(run_dir, t0=t0)
     return run_dir
 
 
@@ -546,7 +546,7 @@ def plot_results(run_dir: Path, results: dict, orders_by: dict, orders_demo: Any
            and any(a in results for a in ABLATION_METHODS)]
     for name, ms in (("t_bars", main), ("t_bars_ablation", abl)):
         if ms:
-            common.plot_bars(list(T_COLS), series(ms), run_dir / f"{name}.png",
+            plots.plot_bars(list(T_COLS), series(ms), run_dir / f"{name}.png",
                              ylabel="P(at least N tasks)",
                              title="MJX kitchen: mean ± std over seeds",
                              reference={f"{PAPER_LABEL[m]} paper": [v[0] for v in PAPER_T[m]]
@@ -557,21 +557,21 @@ def plot_results(run_dir: Path, results: dict, orders_by: dict, orders_demo: Any
         counts = {"Demonstrations (ours)": Counter(K.order_string(o) for o in orders_demo)
                   .most_common(), **counts}
     if counts:
-        common.plot_top_sequences(counts, run_dir / "task_orders.png", k=top_k, title=title)
+        plots.plot_top_sequences(counts, run_dir / "task_orders.png", k=top_k, title=title)
     counts = {METHOD_NAMES[m]: order_counts(orders_by[m]) for m in ABLATION_METHODS
               if m in orders_by}
     if counts:
-        common.plot_top_sequences(counts, run_dir / "task_orders_ablation.png", k=top_k,
+        plots.plot_top_sequences(counts, run_dir / "task_orders_ablation.png", k=top_k,
                                   title=title)
-    common.plot_training_curves(curves, run_dir / "training_curves.png")
+    plots.plot_training_curves(curves, run_dir / "training_curves.png")
 
 
 def parser() -> argparse.ArgumentParser:
-    """CLI flags (shared ones from experiments.common)."""
+    """CLI flags (shared ones from experiments.cli)."""
     p = argparse.ArgumentParser(
         prog="python -m experiments.kitchen", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        parents=[common.parent_parser(default_preset="quick", presets=list(PRESETS))],
+        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS))],
         epilog="presets: quick = 2-core CPU in minutes (tiny trunks, 100 demos, 300 steps, 64 "
                "envs); paper = the paper's hyperparameters on a GPU (566 demos, 1,000 envs, "
                "resumable); tiny = seconds-scale smoke test used by the tests. methods: "
@@ -579,7 +579,7 @@ def parser() -> argparse.ArgumentParser:
                + f"; default {','.join(MAIN_METHODS)}, --ablation adds "
                + ",".join(ABLATION_METHODS),
     )
-    common.add_demo_flags(
+    cli.add_demo_flags(
         p, demos="scripted", default_data=f"runs/kitchen/demos/expert-{EXPERT_TAG}-<n>-seed<k>.npz",
         n_demos_help="scripted demos to collect/use (default: the preset's; the first n "
                      "episodes of --data)",
@@ -597,7 +597,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     if args.command == "collect":
         preset = _preset(args)
-        common.collect_command(
+        cli.collect_command(
             args.data, f"kitchen_expert_{preset.n_demos}.npz", lambda path: load_or_collect(
                 path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
         return

@@ -35,8 +35,10 @@ import numpy as np
 
 from envs import pusht as P
 from envs import pusht_expert
-from experiments import common
+from experiments import cli, plots, rundir
+from experiments.tables import Cell, Table
 from wpjax import data as wdata
+from wpjax import viz
 from wpjax.algos import diffusion
 from wpjax.nn import DPWaveletConfig, TDiffConfig
 from wpjax.nn.blocks import GELUS
@@ -244,31 +246,6 @@ def load_eval(path: Path, **meta: Any) -> dict[str, Any] | None:
         return {k: z[k] for k in EVAL_ARRAYS} if same else None
 
 
-def draw_pusht(ax: Any, state5: np.ndarray) -> None:
-    """Draw one Push-T frame (goal T in green, block T in grey, agent disc) from a 5-d state."""
-    from matplotlib.patches import Circle, Polygon
-
-    def t_polys(pose):
-        x, y, a = pose
-        c, s = np.cos(a), np.sin(a)
-        rot = np.array([[c, -s], [s, c]])
-        polys = []
-        for cx, cy, hw, hh in P.T_BOXES:
-            corners = np.array([[cx - hw, cy - hh], [cx + hw, cy - hh],
-                                [cx + hw, cy + hh], [cx - hw, cy + hh]])
-            polys.append(corners @ rot.T + np.array([x, y]))
-        return polys
-
-    for poly in t_polys(P.GOAL_POSE):
-        ax.add_patch(Polygon(poly, closed=True, color="#8fd18f", alpha=0.6))
-    for poly in t_polys(state5[2:5]):
-        ax.add_patch(Polygon(poly, closed=True, color="#6d7b8d"))
-    ax.add_patch(Circle(state5[:2], P.AGENT_RADIUS, color="#4169e1"))
-    ax.set_xlim(0, P.WINDOW)
-    ax.set_ylim(P.WINDOW, 0)  # +y down, as the original's pixels
-    ax.set_aspect("equal")
-
-
 # ----------------------------------------------------------------------------- run
 
 
@@ -312,13 +289,13 @@ def run(args: argparse.Namespace) -> Path:
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
         raise SystemExit(f"--methods: unknown {unknown}; choose from {list(METHOD_NAMES)}")
-    seeds = list(range(common.check_seeds(args.seeds)))
-    run_dir = common.make_run_dir("pusht", preset.name, out=args.out, resume=args.resume)
+    seeds = list(range(cli.check_seeds(args.seeds)))
+    run_dir = rundir.make_run_dir("pusht", preset.name, out=args.out, resume=args.resume)
     print(f"run directory: {run_dir}", flush=True)
     if args.zarr is not None:
         dataset = wdata.load_zarr(args.zarr)
     else:
-        data_path = args.data or (common.RUNS / "pusht" / "demos" /
+        data_path = args.data or (rundir.RUNS / "pusht" / "demos" /
                                   f"expert-{preset.n_demos}-seed{args.data_seed}.npz")
         dataset = load_or_collect(Path(data_path), preset.n_demos, seed=args.data_seed,
                                   batch=preset.expert_batch)
@@ -347,11 +324,10 @@ def run(args: argparse.Namespace) -> Path:
                  max_seconds=None if args.max_seconds is None
                  else args.max_seconds - (time.time() - t0))
         if not fr.finished:
-            common.save_json(run_dir / "status.json", {"finished": False, "method": method,
-                                                        "step": fr.step})
+            rundir.save_status(run_dir, finished=False, method=method, step=fr.step)
             print(f"{method}: stopped at step {fr.step}/{preset.train.steps} (time budget); "
                   f"rerun with --resume --out {run_dir} to continue", flush=True)
-            common.finish(run_dir, t0=t0)
+            rundir.finish(run_dir, t0=t0)
             return run_dir
         params = fr.trainer.eval_params(fr.states)
         print(f"evaluating {METHOD_NAMES[method]} on {n_envs} + {preset.n_protocol} envs "
@@ -367,7 +343,7 @@ def run(args: argparse.Namespace) -> Path:
               f"{res['protocol_success'].mean():.3f})  [{res['eval_seconds']:.0f} s]",
               flush=True)
 
-    table = common.Table(
+    table = Table(
         title=f"Push-T (MJX re-creation), {len(seeds)} seeds, preset {preset.name}",
         columns=[f"score ({n_envs} starts)", f"success ({n_envs} starts)",
                  f"score ({preset.n_protocol} protocol starts)",
@@ -388,42 +364,42 @@ def run(args: argparse.Namespace) -> Path:
     for method in methods:
         mean, std = PAPER[method]
         table.add_reference(METHOD_NAMES[method],
-                            {"paper Table 3": common.Cell(mean=mean, std=std, n=3)})
+                            {"paper Table 3": Cell(mean=mean, std=std, n=3)})
     table.save(run_dir, "results")
     print(table.to_markdown())
 
-    common.plot_training_curves(curves, run_dir / "training_curves.png")
-    common.plot_histogram({METHOD_NAMES[m]: results[m]["max_coverage"] for m in methods},
+    plots.plot_training_curves(curves, run_dir / "training_curves.png")
+    plots.plot_histogram({METHOD_NAMES[m]: results[m]["max_coverage"] for m in methods},
                           run_dir / "coverage_histogram.png", xlabel="max coverage per episode")
     for method in methods:
         states = results[method]["states"]  # (seeds, n_record, T+1, 5): first seed's episodes
         first = jax.tree.map(lambda a: np.asarray(a)[0], states)
         episodes = list(range(min(preset.n_record, 4)))
-        common.write_strip(first, draw_pusht, run_dir / f"rollouts_{method}.png",
+        viz.write_strip(first, P.draw, run_dir / f"rollouts_{method}.png",
                            episodes=episodes, n_frames=8)
-        common.write_gif(first, draw_pusht, run_dir / f"rollout_{method}.gif", stride=3)
+        viz.write_gif(first, P.draw, run_dir / f"rollout_{method}.gif", stride=3)
 
     per_seed = {m: {k: np.asarray(v).tolist() for k, v in results[m].items()
                     if k in ("score", "success", "protocol_score", "protocol_success",
                              "eval_seconds")} for m in methods}
-    common.save_json(run_dir / "results_per_seed.json", {
+    rundir.save_json(run_dir / "results_per_seed.json", {
         "preset": preset.name, "seeds": seeds, "n_envs": n_envs, "per_seed": per_seed,
         "dataset": {"episodes": len(dataset.episode_ends), "steps": int(dataset.obs.shape[0])},
-        "run": common.run_info(t0),
+        "run": rundir.run_info(t0),
     })
-    common.save_json(run_dir / "status.json", {"finished": True})
-    common.finish(run_dir, t0=t0)
+    rundir.save_status(run_dir, finished=True)
+    rundir.finish(run_dir, t0=t0)
     return run_dir
 
 
 def parser() -> argparse.ArgumentParser:
-    """CLI flags (shared ones from experiments.common)."""
+    """CLI flags (shared ones from experiments.cli)."""
     p = argparse.ArgumentParser(
         prog="python -m experiments.pusht", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        parents=[common.parent_parser(default_preset="quick", presets=list(PRESETS))],
+        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS))],
     )
-    common.add_demo_flags(
+    cli.add_demo_flags(
         p, demos="expert", default_data="runs/pusht/demos/expert-<n>-seed<k>.npz",
         n_demos_help="expert demos to collect/use (default: the preset's)",
         eval_seed_help="seed of the evaluation starts",
@@ -431,7 +407,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--zarr", type=Path, default=None,
                    help="train on Diffusion Policy's pusht_cchi_v7_replay.zarr instead")
-    p.add_argument("--eval-sampler", type=common.sampler_arg, default=None, dest="eval_sampler",
+    p.add_argument("--eval-sampler", type=cli.sampler_arg, default=None, dest="eval_sampler",
                    help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
                         "paper: ddpm-100, DP's)")
     p.add_argument("--eval-dtype", choices=[d for d in diffusion.INFERENCE_DTYPES if d],
@@ -453,7 +429,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "collect":
         preset = PRESETS[args.preset]()
         n = args.n_demos or preset.n_demos
-        common.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
+        cli.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
             path, n, seed=args.data_seed, batch=preset.expert_batch))
         return
     run(args)

@@ -46,7 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import cli, plots, rundir
+from experiments.tables import Table
 from wpjax import sharding
 
 PyTree = Any
@@ -433,7 +434,7 @@ def run_program(
         states, done = got["state"], int(got["meta"]["chunks_done"])
         losses = [list(v) for v in got["meta"]["losses"]]
     t0 = time.time()
-    for i in common.progress(range(done, chunks), desc="sweep chunks", enabled=progress,
+    for i in cli.progress(range(done, chunks), desc="sweep chunks", enabled=progress,
                              initial=done, total=chunks):
         states, m = sharding.sweep_map(chunk_fn, (tree, states), mesh=mesh)
         losses.append([float(x) for x in np.asarray(sharding.to_host(m["loss"]))])
@@ -494,7 +495,7 @@ def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = 
         pdir = None if run_dir is None else Path(run_dir) / "programs" / str(p_i)
         done_file = None if pdir is None else pdir / "result.json"
         if done_file is not None and args.resume and done_file.exists():
-            saved = common.load_json(done_file)
+            saved = rundir.load_json(done_file)
             rows += saved["rows"]
             timings.append(saved["timings"])
             continue
@@ -514,19 +515,19 @@ def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = 
                  **{k: float(v[i]) for k, v in res.items()}} for i in range(len(seeds))]
         rows += prow
         if done_file is not None:
-            common.save_json(done_file, {"rows": prow, "timings": tm})
+            rundir.save_json(done_file, {"rows": prow, "timings": tm})
     return {"rows": rows, "timings": timings, "mesh": dict(mesh.shape), "moved_to_separate": moved,
             "spec": spec, "complete": complete}
 
 
 def sweep_table(rows: Sequence[Mapping[str, Any]], spec: SweepSpec,
-                metrics: Sequence[str] = ("score", "success", "loss")) -> common.Table:
+                metrics: Sequence[str] = ("score", "success", "loss")) -> Table:
     """Mean ± std over seeds per configuration."""
     names = [a.name for a in spec.separate + spec.grid]
     groups: dict[tuple, list[Mapping[str, Any]]] = {}
     for r in rows:
         groups.setdefault(tuple(r.get(n) for n in names), []).append(r)
-    t = common.Table(f"Sweep ({len(spec.seeds)} seeds per configuration)", list(metrics),
+    t = Table(f"Sweep ({len(spec.seeds)} seeds per configuration)", list(metrics),
                      row_header="Configuration", digits=4,
                      note="mean ± sample std (ddof=1) over seeds; score = mean max reward per "
                           "episode, success = success rate.")
@@ -539,7 +540,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """CLI entry point (see module docstring)."""
     ap = argparse.ArgumentParser(
         prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
-        parents=[common.parent_parser(default_n_envs=64)],
+        parents=[cli.parent_parser(default_n_envs=64)],
         formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--target", choices=("toy", "pusht"), default="toy")
     ap.add_argument("--grid", action="append", default=[], type=parse_axis,
@@ -563,12 +564,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = ap.parse_args(argv)
     if args.distributed:
         sharding.init_distributed()
-    common.check_seeds(args.seeds)
+    cli.check_seeds(args.seeds)
     if args.n_envs is None or args.n_envs < 1:
         raise SystemExit("--n-envs must be >= 1")
     t_start = time.time()
     spec = SweepSpec(tuple(range(args.seeds)), tuple(args.grid), tuple(args.separate))
-    run_dir = common.make_run_dir("sweep", f"{args.target}-{args.preset}", out=args.out,
+    run_dir = rundir.make_run_dir("sweep", f"{args.target}-{args.preset}", out=args.out,
                                   resume=args.resume)
     deadline = None if args.max_seconds is None else t_start + args.max_seconds
     out = run_sweep(args, spec, run_dir, deadline)
@@ -576,24 +577,24 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if not out["complete"]:
         print(f"stopped at the --max-seconds budget; continue with: python -m experiments.sweep "
               f"... --resume --out {run_dir}")
-        common.finish(run_dir, t0=t_start)
+        rundir.finish(run_dir, t0=t_start)
         return {"run_dir": run_dir, "table": None, **out}
     table = sweep_table(out["rows"], spec)
     table.save(run_dir, "sweep")
-    common.save_json(run_dir / "results.json", {k: v for k, v in out.items() if k != "spec"})
-    common.save_csv(run_dir / "results.csv", out["rows"])
+    rundir.save_json(run_dir / "results.json", {k: v for k, v in out.items() if k != "spec"})
+    rundir.save_csv(run_dir / "results.csv", out["rows"])
     labels = [r[0] for r in table.rows]
     means = [r[1]["score"].mean for r in table.rows]
     stds = [r[1]["score"].std for r in table.rows]
-    common.plot_sweep(labels, means, stds, run_dir / "sweep.png", ylabel="score",
+    plots.plot_sweep(labels, means, stds, run_dir / "sweep.png", ylabel="score",
                       title=f"{args.target}: score per configuration")
-    info = common.run_info(t_start, mesh=out["mesh"], n_points=len(out["rows"]),
+    info = rundir.run_info(t_start, mesh=out["mesh"], n_points=len(out["rows"]),
                            timings=out["timings"])
-    common.save_json(run_dir / "run_info.json", info)
+    rundir.save_json(run_dir / "run_info.json", info)
     print(table.to_markdown())
     print(f"mesh {out['mesh']} on {info['devices']}; "
           + "; ".join(f"{_label(t['static'])}: {t['program_s']:.1f} s" for t in out["timings"]))
-    common.finish(run_dir, t0=t_start)
+    rundir.finish(run_dir, t0=t_start)
     return {"run_dir": run_dir, "table": table, **out}
 
 

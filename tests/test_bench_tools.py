@@ -1,18 +1,13 @@
-"""Benchmark scripts: flags parse, a tiny lifting run writes a table and JSON, tables render."""
+"""The benchmark tools' CLIs: flags parse, tiny runs write a table and JSON, tables render."""
 
-import dataclasses
 import json
 
 import pytest
 
-from experiments import common
 from experiments.bench import eval as bench_eval
 from experiments.bench import lifting as bench_lifting
 from experiments.bench import policy as bench_policy
 from experiments.bench import train as bench_train
-from wpjax.algos import diffusion
-from wpjax.lifting import CONV_IMPLS
-from wpjax.nn.blocks import ATTN_IMPLS
 
 
 @pytest.mark.parametrize("module", [bench_lifting, bench_train, bench_eval, bench_policy])
@@ -101,93 +96,12 @@ def test_bench_train_compile_only_compiles_without_running():
     assert row["compile_s"] > 0 and row["ms_per_step"] != row["ms_per_step"]  # NaN: not run
 
 
-def test_with_conv_impl_touches_only_wavelet_trunks():
-    from wpjax.algos import bet
-
-    assert bench_train.with_conv_impl(bet.quick(), "matmul") == bet.quick()  # MinGPT: no convs
-    cfg = bench_train.with_conv_impl(diffusion.quick_wavelet(), "matmul")
-    assert cfg.trunk.conv_impl == "matmul"
-    assert cfg == dataclasses.replace(diffusion.quick_wavelet(), trunk=cfg.trunk)
-
-
 def test_bench_eval_max_contacts_flag():
     from envs import pusht
 
     assert bench_eval.parser().parse_args([]).max_contacts == pusht.MAX_CONTACTS
     assert bench_eval.parser().parse_args(["--max-contacts", "all"]).max_contacts is None
     assert bench_eval.parser().parse_args(["--max-contacts", "10"]).max_contacts == 10
-
-
-def test_bench_eval_precision_reaches_the_policy():
-    assert bench_eval.parser().parse_args([]).precision is None
-    args = bench_eval.parser().parse_args(["--precision", "BF16_BF16_F32"])
-    policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, precision=args.precision)
-    assert policy.config.inference_precision == "BF16_BF16_F32"
-    with pytest.raises(ValueError, match="inference_precision"):
-        bench_eval.dp_policy(True, "ddim", 10, params={}, precision="fast")
-
-
-def test_numerics_flags_reach_the_policy():
-    from experiments.bench import original_env as bench_pusht_original
-    from experiments.bench import profile_eval
-
-    assert bench_eval.parser().parse_args([]).dtype is None
-    for parser, flag in ((bench_eval.parser(), "--dtype"), (profile_eval.parser(), "--dtype"),
-                         (bench_pusht_original.parser(), "--dp-dtype")):
-        args = parser.parse_args([flag, "bfloat16"])
-        action = next(a for a in parser._actions if a.dest == "dtype")
-        assert sorted(action.choices) == sorted(d for d in diffusion.INFERENCE_DTYPES if d)
-        policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, dtype=args.dtype)
-        assert policy.config.inference_dtype == "bfloat16"
-    assert common.numerics_label(None, None) == "matmuls default, float32"
-    assert common.numerics_label("BF16_BF16_F32", "bfloat16") == "matmuls BF16_BF16_F32, bfloat16"
-    for parser, flag in ((bench_eval.parser(), "--gelu"), (profile_eval.parser(), "--gelu"),
-                         (bench_pusht_original.parser(), "--dp-gelu")):
-        args = parser.parse_args([flag, "tanh"])
-        policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, gelu=args.gelu)
-        assert policy.config.inference_gelu == "tanh"
-        assert parser.parse_args([]).gelu is None
-    assert common.numerics_label(None, "bfloat16", "tanh") == "matmuls default, bfloat16, tanh GELU"
-    for parser, flag in ((bench_eval.parser(), "--conv-impl"),
-                         (profile_eval.parser(), "--conv-impl"),
-                         (bench_pusht_original.parser(), "--dp-conv-impl")):
-        args = parser.parse_args([flag, "conv"])
-        action = next(a for a in parser._actions if a.dest == "conv_impl")
-        assert sorted(action.choices) == sorted(CONV_IMPLS)
-        policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, trunk="dp-wavelet",
-                                         conv_impl=args.conv_impl)
-        assert policy.config.inference_conv_impl == "conv"
-        assert parser.parse_args([]).conv_impl is None
-    assert (common.numerics_label(None, "bfloat16", conv_impl="conv")
-            == "matmuls default, bfloat16, conv-form convolutions")
-    for parser, flag in ((bench_eval.parser(), "--attn-impl"),
-                         (profile_eval.parser(), "--attn-impl"),
-                         (bench_pusht_original.parser(), "--dp-attn-impl")):
-        args = parser.parse_args([flag, "reduce"])
-        action = next(a for a in parser._actions if a.dest == "attn_impl")
-        assert sorted(action.choices) == sorted(ATTN_IMPLS)
-        for trunk in ("dp-t", "dp-wavelet"):
-            policy, _ = bench_eval.dp_policy(True, "ddim", 10, params={}, trunk=trunk,
-                                             **common.sampling_numerics(args))
-            assert policy.config.inference_attn_impl == "reduce"
-        assert parser.parse_args([]).attn_impl is None
-    assert (common.numerics_label(None, "bfloat16", attn_impl="reduce")
-            == "matmuls default, bfloat16, reduce-form attention")
-
-
-def test_bench_eval_trunk_picks_the_policy_in_the_loop():
-    from wpjax.nn import DPWaveletConfig, TDiffConfig
-
-    assert bench_eval.parser().parse_args([]).trunk == "dp-t"
-    flag = next(a for a in bench_eval.parser()._actions if a.dest == "trunk")
-    assert sorted(flag.choices) == sorted(bench_eval.DP_TRUNKS)  # the flag offers every trunk
-    pol, params = bench_eval.dp_policy(True, "ddim", 10, trunk="dp-wavelet")
-    assert isinstance(pol.config.trunk, DPWaveletConfig)
-    assert bench_eval.dp_label("dp-wavelet", True, params).startswith("DP-Wavelet quick (")
-    pol, params = bench_eval.dp_policy(True, "ddpm", 100)
-    assert isinstance(pol.config.trunk, TDiffConfig) and pol.config.sampler == "ddpm"
-    with pytest.raises(ValueError, match="trunk"):
-        bench_eval.dp_policy(True, "ddim", 10, params={}, trunk="bet")
 
 
 def test_bench_policy_times_each_attention_form_at_each_batch(tmp_path):

@@ -152,10 +152,14 @@ def _point_params(n=None):
 
 def test_same_key_same_numbers_and_success():
     env, pol = PointEnv(), GainPolicy()
-    kw = dict(n_envs=32, info_keys=("dist",))
-    r1 = evaluate.rollout(env, pol, _point_params(), key=jax.random.key(7), **kw)
-    r2 = evaluate.rollout(env, pol, _point_params(), key=jax.random.key(7), **kw)
-    r3 = evaluate.rollout(env, pol, _point_params(), key=jax.random.key(8), **kw)
+    run = evaluate.make_rollout(env, pol, n_envs=32, info_keys=("dist",))  # compiled once
+    r1 = run(_point_params(), jax.random.key(7))
+    r2 = run(_point_params(), jax.random.key(7))
+    r3 = run(_point_params(), jax.random.key(8))
+    r0 = evaluate.rollout(env, pol, _point_params(), key=jax.random.key(7), n_envs=32,
+                          info_keys=("dist",))  # the one-call form: the same program
+    for a, b in zip(jax.tree.leaves(r0), jax.tree.leaves(r1)):
+        np.testing.assert_array_equal(a, b)
     for a, b in zip(jax.tree.leaves(r1), jax.tree.leaves(r2)):
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(r1.max_reward, r3.max_reward)
@@ -174,9 +178,10 @@ def test_rollout_seeds_equals_loop_and_records_states():
     assert rs.max_reward.shape == (3, 8)
     assert rs.states.shape == (3, 2, env.max_steps + 1, 1)
     keys = jax.random.split(key, 3)
+    run = evaluate.make_rollout(env, pol, **kw)
     for i in range(3):
         p_i = jax.tree.map(lambda x, i=i: x[i], params)
-        r = evaluate.rollout(env, pol, p_i, key=keys[i], **kw)
+        r = run(p_i, keys[i])
         np.testing.assert_allclose(rs.max_reward[i], r.max_reward, rtol=1e-6)
         np.testing.assert_array_equal(rs.length[i], r.length)
         np.testing.assert_allclose(rs.traces["dist"][i], r.traces["dist"], rtol=1e-6, atol=1e-6)
@@ -204,9 +209,11 @@ def test_init_state_and_errors():
     with pytest.raises(ValueError, match="n_seeds"):
         bad = {"gain": jnp.ones(3), "noise": jnp.ones(2)}
         evaluate.rollout_seeds(env, pol, bad, n_envs=2, key=jax.random.key(0))
-
-
-def test_throughput_reports_positive_rates():
-    out = evaluate.throughput(PointEnv(), GainPolicy(), _point_params(), n_envs=8,
-                              key=jax.random.key(0), n_steps=6, repeats=1)
-    assert out["env_steps_per_s"] > 0 and out["env_steps_per_s_with_policy"] > 0
+    with pytest.raises(TypeError, match="rollout_seeds"):
+        evaluate.rollout(env, pol, _point_params(), n_envs=2, key=jax.random.key(0), n_seeds=2)
+    with pytest.raises(TypeError, match="leading axis of params_stacked"):
+        evaluate.rollout_seeds(env, pol, _point_params(3), n_envs=2, key=jax.random.key(0),
+                               n_seeds=3)
+    with pytest.raises(TypeError, match="unexpected keyword"):  # a misspelt option is named
+        evaluate.rollout(env, pol, _point_params(), n_envs=2, key=jax.random.key(0),
+                         info_key=("dist",))

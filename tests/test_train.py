@@ -93,12 +93,13 @@ def test_vmapped_seeds_equal_single():
     assert not np.allclose(p[0], p[1])
 
 
-def test_compile_train_chunks_runs_the_same_program_as_train_chunks():
+def test_jitted_train_chunks_is_the_program_train_chunks_runs():
     tr = train.make_train(linear_policy(use_ema=True), CFG, tiny_dataset())
     states = tr.init_states(jnp.stack([jax.random.PRNGKey(s) for s in (0, 1)]))
-    run, compiled = tr.compile_train_chunks(states, 5)
+    program, arrays = tr.jitted_train_chunks()
+    compiled = program.lower(states, arrays, 5).compile()  # what HLO tools read
     assert "HloModule" in compiled.as_text()
-    a, ma = run(states)
+    a, ma = compiled(states, arrays)
     b, mb = tr.train_chunks(states, 5)
     tree_close(a.params, b.params, atol=0)  # the same program: bitwise equal
     np.testing.assert_array_equal(np.asarray(ma["loss"]), np.asarray(mb["loss"]))

@@ -8,18 +8,18 @@ step by step. Everything runs inside one `jax.jit` of a nested `lax.scan` (outer
 chunks, inner: the steps of one chunk). An environment that reports `done` (or reaches
 `max_steps`) is frozen: its state, observation history and statistics stop changing. Policy
 calls and env steps run under the name scopes `policy` and `env`, so that a profile of the
-program (`experiments/profile_eval.py`) can tell their kernels apart.
+program (`experiments/bench/profile_eval.py`) can tell their kernels apart.
 
 Records hold per-episode statistics (max reward, final reward, success-ever, length) plus the
-info traces / final info values the caller asks for by key. `rollout_seeds` vmaps the same
-program over a leading seed axis of the parameters. `throughput` times env steps per second
-with and without the policy in the loop.
+info traces / final info values the caller asks for by key. `make_rollout` builds and jits the
+program once; `rollout` and `rollout_seeds` (the same program vmapped over a leading seed axis
+of the parameters) build it for one call. A caller that evaluates the same settings many
+times keeps `make_rollout`'s function: each call of `rollout` compiles anew.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -336,33 +336,7 @@ def make_rollout(
     return env_jit(run_seeds)
 
 
-_CACHE: dict[tuple, tuple[Any, Any, Callable[..., Records]]] = {}
-
-
-def _cached(env: Any, policy: Any, **kw: Any) -> Callable[..., Records]:
-    try:
-        hkey = (id(env), id(policy), tuple(sorted((k, _hashable(v)) for k, v in kw.items())))
-        hash(hkey)
-    except TypeError:
-        return make_rollout(env, policy, **kw)
-    hit = _CACHE.get(hkey)
-    if hit is not None and hit[0] is env and hit[1] is policy:
-        return hit[2]
-    if len(_CACHE) > 32:
-        _CACHE.clear()
-    fn = make_rollout(env, policy, **kw)
-    _CACHE[hkey] = (env, policy, fn)  # strong refs keep ids valid
-    return fn
-
-
-def _hashable(v: Any) -> Any:
-    if isinstance(v, list):
-        return tuple(v)
-    if isinstance(v, Mesh):
-        return ("mesh", id(v))
-    if callable(v):
-        return ("fn", id(v))
-    return v
+_SEED_OPTIONS = ("n_seeds", "seed_axis")
 
 
 def rollout(
@@ -370,38 +344,22 @@ def rollout(
     policy: Any,
     params: PyTree,
     *,
-    n_envs: int,
     key: jax.Array,
-    max_steps: int | None = None,
-    info_keys: Sequence[str] = (),
-    final_info_keys: Sequence[str] = (),
-    success_key: str | None = "success",
-    record_states: int = 0,
-    record_fn: Callable[[Any], PyTree] | None = None,
     init_state: Any = None,
-    mesh: Mesh | None = None,
-    env_axis: str = "env",
+    **options: Any,
 ) -> Records:
-    """Evaluate `policy` with `params` on `n_envs` parallel envs -> Records with (n_envs,) fields.
+    """Evaluate `policy` with `params` once -> Records with (n_envs,) fields.
 
-    `info_keys`: per-step traces `(n_envs, max_steps, ...)`; `final_info_keys`: final-state info;
-    `record_states`: record `record_fn(state)` (default `state.obs`) for the first k envs.
-    Same key, same numbers. `max_steps` defaults to `env.max_steps` / `env.episode_length`.
+    `options` are `make_rollout`'s keywords (`n_envs` is required; `max_steps`, `info_keys`,
+    `final_info_keys`, `success_key`, `record_states`, `record_fn`, `mesh`, `env_axis`): the
+    same as `make_rollout(env, policy, **options)(params, key, init_state)`, which compiles
+    the program for this call. A caller that evaluates the same settings more than once keeps
+    `make_rollout`'s function and calls it instead. Same key, same numbers.
     """
-    fn = _cached(
-        env,
-        policy,
-        n_envs=n_envs,
-        max_steps=max_steps,
-        info_keys=tuple(info_keys),
-        final_info_keys=tuple(final_info_keys),
-        success_key=success_key,
-        record_states=record_states,
-        record_fn=record_fn,
-        mesh=mesh,
-        env_axis=env_axis,
-    )
-    return fn(params, key, init_state)
+    given = [k for k in _SEED_OPTIONS if k in options]
+    if given:
+        raise TypeError(f"rollout: {given} belong to rollout_seeds (params with a seed axis)")
+    return make_rollout(env, policy, **options)(params, key, init_state)
 
 
 def rollout_seeds(
@@ -409,100 +367,23 @@ def rollout_seeds(
     policy: Any,
     params_stacked: PyTree,
     *,
-    n_envs: int,
     key: jax.Array,
-    max_steps: int | None = None,
-    info_keys: Sequence[str] = (),
-    final_info_keys: Sequence[str] = (),
-    success_key: str | None = "success",
-    record_states: int = 0,
-    record_fn: Callable[[Any], PyTree] | None = None,
     init_state: Any = None,
-    mesh: Mesh | None = None,
-    env_axis: str = "env",
-    seed_axis: str | None = None,
+    **options: Any,
 ) -> Records:
     """`rollout` vmapped over the leading seed axis of params -> Records of (n_seeds, n_envs).
 
-    Seed i uses `jax.random.split(key, n_seeds)[i]`, so the result equals
+    `options` as `rollout`'s, plus `seed_axis` (with `mesh`: shard the seeds over it); the
+    number of seeds is the leading axis of `params_stacked`. Seed i uses
+    `jax.random.split(key, n_seeds)[i]`, so the result equals
     `rollout(..., params[i], key=split(key, n_seeds)[i])` for each i. A given `init_state`
     (n_envs leading) is shared by all seeds.
     """
+    if "n_seeds" in options:
+        raise TypeError("rollout_seeds: n_seeds is the leading axis of params_stacked; "
+                        "do not pass it")
     leaves = jax.tree.leaves(params_stacked)
     if not leaves or leaves[0].ndim < 1:
         raise ValueError("params_stacked must be a pytree of arrays with a leading seed axis")
     n_seeds = int(leaves[0].shape[0])
-    fn = _cached(
-        env,
-        policy,
-        n_envs=n_envs,
-        max_steps=max_steps,
-        info_keys=tuple(info_keys),
-        final_info_keys=tuple(final_info_keys),
-        success_key=success_key,
-        record_states=record_states,
-        record_fn=record_fn,
-        n_seeds=n_seeds,
-        mesh=mesh,
-        env_axis=env_axis,
-        seed_axis=seed_axis,
-    )
-    return fn(params_stacked, key, init_state)
-
-
-def _time(fn: Callable[[], Any], repeats: int) -> float:
-    jax.block_until_ready(fn())  # warm-up / compile
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def throughput(
-    env: Any,
-    policy: Any,
-    params: PyTree,
-    *,
-    n_envs: int,
-    key: jax.Array,
-    n_steps: int = 100,
-    repeats: int = 3,
-    env_only: bool = True,
-) -> dict[str, float]:
-    """Env steps/s over n_envs x n_steps, without / with the policy in the loop (best of repeats).
-
-    Without policy: reset + `lax.scan` of vmapped `env.step` on zero actions (skipped, and its
-    entries NaN, with `env_only=False`). With policy: the full `rollout` program (policy every
-    `action_horizon` steps); envs that finish early are frozen but still computed, so both
-    count `n_envs * n_steps` steps.
-    """
-    if n_steps < 1 or repeats < 1:
-        raise ValueError(f"n_steps and repeats must be >= 1, got {n_steps}, {repeats}")
-    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
-    action_size = int(env.action_size)
-
-    @env_jit
-    def bare_env(k):
-        s = v_reset(jax.random.split(k, n_envs))
-        a = jnp.zeros((n_envs, action_size), jnp.float32)
-
-        def body(s, _):
-            return v_step(s, a), None
-
-        s, _ = jax.lax.scan(body, s, None, length=n_steps)
-        return s.obs
-
-    with_policy = make_rollout(env, policy, n_envs=n_envs, max_steps=n_steps, success_key=None)
-    t_env = _time(lambda: bare_env(key), repeats) if env_only else float("nan")
-    t_pol = _time(lambda: with_policy(params, key).length, repeats)
-    steps = float(n_envs * n_steps)
-    return {
-        "n_envs": float(n_envs),
-        "n_steps": float(n_steps),
-        "env_steps_per_s": steps / t_env,
-        "env_steps_per_s_with_policy": steps / t_pol,
-        "seconds_env_only": t_env,
-        "seconds_with_policy": t_pol,
-    }
+    return make_rollout(env, policy, n_seeds=n_seeds, **options)(params_stacked, key, init_state)

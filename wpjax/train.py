@@ -294,20 +294,13 @@ class Trainer:
         """jit(vmap(train_chunk)) over seeds: metrics (S, n_steps)."""
         return self._chunks_fn()(states, self._device_arrays("train"), n_steps)
 
-    def lower_train_chunks(self, states: TrainState, n_steps: int) -> jax.stages.Lowered:
-        """`train_chunks`' own jitted program lowered for `states` (e.g. `.compile().as_text()`
-        gives the optimised HLO that runs; with a persistent compilation cache, a cache hit)."""
-        return self._chunks_fn().lower(states, self._device_arrays("train"), n_steps)
-
-    def compile_train_chunks(
-        self, states: TrainState, n_steps: int
-    ) -> tuple[Callable[[TrainState], tuple[TrainState, dict]], jax.stages.Compiled]:
-        """`train_chunks` for `n_steps`, compiled once: (run(states) -> (states, metrics), the
-        executable). Profilers read the executable's HLO (`.as_text()`) and time `run`, the
-        same program, without compiling twice (a second compile when no cache is set)."""
-        compiled = self.lower_train_chunks(states, n_steps).compile()
-        arrays = self._device_arrays("train")
-        return (lambda st: compiled(st, arrays)), compiled
+    def jitted_train_chunks(self) -> tuple[Callable[..., tuple[TrainState, dict]],
+                                           tuple[jax.Array, jax.Array, jax.Array]]:
+        """(program, arrays): the jitted program behind `train_chunks` and the device-resident
+        data it trains on, (obs, action, index rows). `train_chunks(states, n)` is
+        `program(states, arrays, n)` (`n` static), so `program.lower(states, arrays, n)` lowers
+        the very program that trains, for tools that read its HLO or time its compile."""
+        return self._chunks_fn(), self._device_arrays("train")
 
     def val_losses(self, states: TrainState) -> jax.Array:
         """Validation loss per seed (S,) on the val split (train split when there is none)."""
@@ -476,7 +469,7 @@ def fit(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=config.steps, initial=step, desc=policy.name, dynamic_ncols=True,
-                   disable=os.environ.get("WPJAX_NO_TQDM") == "1")  # as experiments.common
+                   disable=os.environ.get("WPJAX_NO_TQDM") == "1")  # as experiments.cli
 
     def checkpoint(step: int, states: TrainState) -> float:
         nonlocal best_val

@@ -29,15 +29,19 @@ keeps the library calls, `--unrolled-linalg` lowers them so on a CPU as well.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import jax
 
 from envs import pusht as P
-from experiments.bench.train import synthetic_dataset
-from experiments.common import (
+from experiments.bench.harness import (
     benchmark_main,
+    device_label,
+    dp_label,
+    dp_policy,
+    rollout_throughput,
+)
+from experiments.cli import (
     numerics_flags,
     numerics_label_of,
     sampler_arg,
@@ -45,63 +49,6 @@ from experiments.common import (
     trunk_flag,
 )
 from wpjax import linalg as wlinalg
-from wpjax.algos import diffusion
-from wpjax.algos.base import Policy
-from wpjax.evaluate import throughput
-
-# --trunk name -> (label, quick preset, paper preset) of the diffusion policy in the loop
-DP_TRUNKS = {
-    "dp-t": ("DP-T", diffusion.quick, diffusion.pusht),
-    "dp-wavelet": ("DP-Wavelet", diffusion.quick_wavelet, diffusion.pusht_wavelet),
-}
-
-
-def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
-              precision: str | None = None, trunk: str = "dp-t",
-              dtype: str | None = None, gelu: str | None = None,
-              full_horizon: bool = False,
-              condition_cache: bool = True,
-              conv_impl: str | None = None,
-              attn_impl: str | None = None) -> tuple[Policy, dict]:
-    """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
-    sampling with `sampler`-`steps`.
-
-    `precision`, `dtype`, `gelu`: the network's matmul algorithm, compute dtype and GELU form
-    at sampling time (`DiffusionConfig.inference_precision`, `inference_dtype`,
-    `inference_gelu`; None: JAX's default, float32, the trained GELU). `full_horizon`
-    denoises every token (`inference_truncate=False`); by default a causal trunk runs on the
-    tokens the executed actions depend on. `condition_cache=False` encodes DP-T's whole
-    condition memory at every denoising step (`inference_cache_condition=False`). `conv_impl`:
-    the form of DP-Wavelet's convolutions at sampling time (`inference_conv_impl`).
-    `attn_impl`: the form of the network's attentions at sampling time (`inference_attn_impl`).
-
-    Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
-    given: throughput does not depend on the weights, and the samplers share one network, so
-    pass the first call's params to the next.
-    """
-    if trunk not in DP_TRUNKS:
-        raise ValueError(f"trunk must be one of {sorted(DP_TRUNKS)}, got {trunk!r}")
-    _, quick_cfg, paper_cfg = DP_TRUNKS[trunk]
-    base = quick_cfg() if quick else paper_cfg()
-    cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
-                              inference_precision=precision, inference_dtype=dtype,
-                              inference_gelu=gelu,
-                              inference_truncate=False if full_horizon else None,
-                              inference_cache_condition=None if condition_cache else False,
-                              inference_conv_impl=conv_impl,
-                              inference_attn_impl=attn_impl)
-    policy = diffusion.make_policy(cfg)
-    if params is None:
-        ds = synthetic_dataset(20, 2, episodes=4, length=40)
-        params = policy.init(jax.random.PRNGKey(0), ds)
-    return policy, params
-
-
-def dp_label(trunk: str, quick: bool, params: dict) -> str:
-    """'DP-T paper (9.0M)'-style name of `dp_policy`'s network (parameter count from params)."""
-    n = sum(x.size for x in jax.tree.leaves(params["net"]))
-    size = f"{n / 1e6:.1f}M" if n >= 100_000 else f"{n / 1e3:.1f}k"
-    return f"{DP_TRUNKS[trunk][0]} {'quick' if quick else 'paper'} ({size})"
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -117,8 +64,9 @@ def run(args: argparse.Namespace) -> dict:
                 continue
             # the bare env does not depend on the sampler: time it once per n_envs
             first = not any(row["n_envs"] == n for row in rows)
-            r = throughput(env, policy, params, n_envs=n, key=jax.random.PRNGKey(1),
-                           n_steps=args.steps, repeats=args.repeats, env_only=first)
+            r = rollout_throughput(env, policy, params, n_envs=n,
+                                   key=jax.random.PRNGKey(1), n_steps=args.steps,
+                                   repeats=args.repeats, env_only=first)
             if not first:
                 r["env_steps_per_s"] = next(row["env_steps_per_s"] for row in rows
                                             if row["n_envs"] == n)
@@ -129,8 +77,7 @@ def run(args: argparse.Namespace) -> dict:
             print(f"{n:6d} envs  {row['sampler']:9s} env only {r['env_steps_per_s']:12.0f} "
                   f"steps/s   with policy {r['env_steps_per_s_with_policy']:10.0f} steps/s "
                   f"({row['episodes_per_s_with_policy']:.1f} episodes/s)", flush=True)
-    dev = jax.devices()[0]
-    return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+    return {"device": device_label(),
             "policy": dp_label(args.trunk, args.quick, params),
             "max_contacts": args.max_contacts, **sampling_numerics(args),
             # what is in place, not what was asked (an unknown JAX keeps the library calls)

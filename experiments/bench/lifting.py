@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import benchmark_main, time_calls
+from experiments.bench.harness import benchmark_main, device_label, time_calls
 from wpjax import lifting
 
 # Datasheet HBM bandwidth (bytes/s) by jax device_kind substring.
@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                 row["speedup_vs_jaxwt"] = jsec / sec
             rows.append(row)
     header = {
-        "device": f"{device.platform}:{getattr(device, 'device_kind', '')}",
+        "device": device_label(device),
         "shape": shape,
         "levels": args.levels,
         "timer": f"device loop of {args.loop}" if args.loop > 0 else "host, per call",

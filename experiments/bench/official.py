@@ -21,7 +21,7 @@ The networks are the official classes, imported at run time from the git-ignored
     add_noise with 100 squaredcos_cap_v2 steps, epsilon MSE + 0.1 L_detail + 0.1 L_approx),
     backward, AdamW (the models' groups), cosine LR schedule and the official EMAModel step.
 One "step" is therefore a full optimiser step. Batches are synthetic and already on the
-device (data loading is excluded, as in bench_train). Each step is timed with a device
+device (data loading is excluded, as in bench.train). Each step is timed with a device
 synchronisation after it (the official loops read the loss every step); the median over
 `--steps` steps after `--warmup` steps is kept. "compile_s" is the wall time of the first step
 (torch.compile's compilation happens there). torch.compile failures are caught and reported.
@@ -53,15 +53,17 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[2]
+from experiments.bench.harness import device_label, selected_train_cases, time_train_case, timed
+from experiments.rundir import REPO
+
 OFFICIAL = REPO / ".official"
 WAVELET_REPO = "hhuang-code/Wavelet_Policy"
 DP_REPO = "real-stanford/diffusion_policy"
 
 TORCH_HINT = (
     "PyTorch is not importable. Install it in this environment (it is not a wpjax dependency), "
-    "e.g. `/work/venv/bin/pip install torch` (CPU wheel) or use an image that has it (the lent "
-    "GPU image does). Only `--wpjax-only` runs without torch."
+    "e.g. `pip install torch` (CPU wheel), or use an image that has it. Only `--wpjax-only` "
+    "runs without torch."
 )
 OFFICIAL_HINT = (
     "The official code is not in {root}. Fill it (it is git-ignored, never committed):\n"
@@ -131,7 +133,7 @@ class DPCase:
 
 
 def torch_cases(quick: bool) -> list[tuple[str, str, BeTCase | DPCase]]:
-    """(group, name, sizes) of each torch trunk; the same configs as bench_train."""
+    """(group, name, sizes) of each torch trunk; the same configs as bench.train."""
     if quick:
         mingpt = BeTCase(n_layer=2, n_head=2, n_embd=16, window=8, n_bins=8)
         wavelet = BeTCase(n_layer=2, n_head=2, n_embd=16, window=8, n_bins=8)
@@ -338,7 +340,7 @@ def build_bet(off: Official, name: str, cfg: BeTCase, batch: int, device: str, *
     gen = torch.Generator(device="cpu").manual_seed(seed)
     disc = off.KMeansDiscretizer(action_dim=cfg.action_dim, num_bins=cfg.n_bins, device=device,
                                  predict_offsets=True)
-    all_actions = torch.rand(2400, cfg.action_dim, generator=gen) * 2 - 1  # bench_train's size
+    all_actions = torch.rand(2400, cfg.action_dim, generator=gen) * 2 - 1  # as synthetic_dataset's
     with open(os.devnull, "w") as null, contextlib.redirect_stderr(null):  # k-means' tqdm bar
         disc.fit_discretizer(all_actions.to(device))
     obs = torch.randn(pool, batch, cfg.window, cfg.obs_dim, generator=gen).to(device)
@@ -445,20 +447,19 @@ def _sync(device: str) -> None:
 
 
 def time_setup(setup: StepSetup, device: str, *, warmup: int, steps: int) -> dict:
-    """First step (compile) time, then `warmup` more, then the median of `steps` timed steps."""
-    t0 = time.perf_counter()
-    loss = setup.step(0)
-    _sync(device)
-    first = time.perf_counter() - t0
+    """First step (compile) time, then `warmup` more, then the median of `steps` timed steps,
+    each waited for by a device synchronisation (the official loops read the loss every step)."""
+    def sync(_: Any) -> None:
+        _sync(device)
+
+    loss, first = timed(lambda: setup.step(0), wait=sync)
     for i in range(1, warmup):
         setup.step(i)
     _sync(device)
     times = []
     for i in range(steps):
-        t0 = time.perf_counter()
-        loss = setup.step(warmup + i)
-        _sync(device)
-        times.append(time.perf_counter() - t0)
+        loss, seconds = timed(lambda i=i: setup.step(warmup + i), wait=sync)
+        times.append(seconds)
     med = statistics.median(times)
     times.sort()
     return {"compile_s": first, "ms_per_step": 1e3 * med, "final_loss": float(loss.item()),
@@ -541,27 +542,25 @@ def _wpjax_batches(args: argparse.Namespace, group: str) -> list[int]:
 
 def run_wpjax(args: argparse.Namespace, on_row: Callable[[dict], None] | None = None,
               on_info: Callable[[dict], None] | None = None) -> tuple[list[dict], str]:
-    """bench_train's cases (and batches as the torch side) in this process; (rows, jax device)."""
-    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # share the GPU with torch
+    """bench.train's cases (and batches as the torch side) in this process; (rows, jax device)."""
+    # read when JAX's GPU backend starts, below: share the GPU with torch
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     import jax
 
-    from experiments.bench import train as bt
-
-    d = jax.devices()[0]
-    jdev = f"{d.platform}:{getattr(d, 'device_kind', '')}"
+    jdev = device_label()
     if on_info:
         on_info({"jax_device": jdev, "jax": jax.__version__})
 
     wanted = None if not args.only else {WPJAX_NAME.get(n, n) for n in args.only}
     rows = []
-    for group, name, pcfg, tcfg, od, ad, make in bt.selected_cases(args.quick, wanted):
+    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.quick, wanted):
         for batch in _wpjax_batches(args, group):
             row = {"group": group, "name": name, "impl": "wpjax", "batch": batch,
                    "framework": f"jax {jax.__version__}"}
             try:
-                r = bt.time_case(pcfg, dataclasses.replace(tcfg, batch_size=batch), od, ad,
-                                 make_policy=make, chunk=args.wpjax_chunk,
-                                 repeats=args.wpjax_repeats)
+                r = time_train_case(pcfg, dataclasses.replace(tcfg, batch_size=batch), od, ad,
+                                    make_policy=make, chunk=args.wpjax_chunk,
+                                    repeats=args.wpjax_repeats)
                 row.update(r)
                 print(f"{group:12s} {name:14s} {'wpjax':14s} batch {batch:5d} "
                       f"{r['samples_per_s']:10.0f} samples/s ({r['ms_per_step']:.2f} ms/step, "
@@ -601,7 +600,7 @@ def _fmt(x: float | None, spec: str) -> str:
 
 
 def to_markdown(result: dict) -> str:
-    """bench_train's columns (trunk cell names the implementation) + a wpjax/torch ratio table."""
+    """bench.train's columns (trunk cell names the implementation) + a wpjax/torch ratio table."""
     rows = result["rows"]
     ok = {(r["group"], r["name"], r["impl"], r["batch"]): r for r in rows if not r.get("error")}
     head = [f"Device {result.get('torch_device') or result.get('jax_device')}"
@@ -675,15 +674,15 @@ def parser() -> argparse.ArgumentParser:
                    help="folder holding Wavelet_Policy/ and diffusion_policy/ "
                         f"(default {OFFICIAL})")
     p.add_argument("--also-wpjax", action="store_true", dest="also_wpjax",
-                   help="also time bench_train's wpjax cases (same batches) for the ratio")
+                   help="also time bench.train's wpjax cases (same batches) for the ratio")
     p.add_argument("--wpjax-only", action="store_true", dest="wpjax_only",
                    help="time only the wpjax cases (no torch needed)")
     p.add_argument("--wpjax-subprocess", action="store_true", dest="wpjax_subprocess",
                    help="with --also-wpjax: run the wpjax cases in a child process")
     p.add_argument("--wpjax-chunk", type=int, default=20, dest="wpjax_chunk",
-                   help="wpjax optimiser steps per timed chunk (bench_train --chunk)")
+                   help="wpjax optimiser steps per timed chunk (bench.train --chunk)")
     p.add_argument("--wpjax-repeats", type=int, default=5, dest="wpjax_repeats",
-                   help="wpjax timed chunks, median kept (bench_train --repeats)")
+                   help="wpjax timed chunks, median kept (bench.train --repeats)")
     p.add_argument("--merge", type=Path, nargs="+", default=None,
                    help="no run: merge these bench_torch.json (or bench_train.json) files into "
                         "one table (rows without 'impl' count as wpjax)")

@@ -10,16 +10,16 @@ policy: `random` (uniform targets in [0, 512]^2 from a seeded generator) or `heu
 towards the goal; it sees only the observation). No rendering happens with the state or
 keypoint observations; SDL's dummy video driver is set anyway. Reported: env steps/s and
 episodes/s over all processes (total / slowest process's wall time), "episodes/s (300)" =
-env steps/s / 300 (bench_eval's definition, comparable to the MJX table), and the mean
+env steps/s / 300 (bench.eval's definition, comparable to the MJX table), and the mean
 steps/s of one process. The policy's own cost is included (negligible for these policies).
 
 `--dp-samplers ddim-10 ddpm-100` adds rows with a diffusion policy in the loop, evaluated the
 way Diffusion Policy evaluates on the original env: a gymnasium `AsyncVectorEnv` of
 `--dp-envs` envs (one process each, state observations), whose states are turned into our
-20-d keypoint observation, and one batched policy call (bench_eval's DP-T, paper size unless
-`--dp-quick`, jitted on JAX's default device, the GPU where there is one) per
+20-d keypoint observation, and one batched policy call (`harness.dp_policy`'s DP-T, paper
+size unless `--dp-quick`, jitted on JAX's default device, the GPU where there is one) per
 `n_action_steps` (8) env steps. This is the same policy and the same per-call work as
-`bench_eval`'s "with policy" column, so the two tables compare env + policy against env +
+`bench.eval`'s "with policy" column, so the two tables compare env + policy against env +
 policy. Episodes end and reset inside the vector env as they come (the observation history
 is not reset there; throughput does not depend on it). The policy's share of the wall time
 is reported.
@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.common import (
+from experiments.cli import (
     numerics_flags,
     positive_int,
     sampler_arg,
@@ -187,12 +187,14 @@ def run_one(policy: str, processes: int, args: argparse.Namespace) -> dict:
 
 
 def run_dp(policy: Any, params: Any, label: str, n_envs: int, args: argparse.Namespace) -> dict:
-    """`policy` (bench_eval's DP-T) stepping an `AsyncVectorEnv` of `n_envs` original envs."""
+    """`policy` (`harness.dp_policy`'s DP-T) stepping an `AsyncVectorEnv` of `n_envs` original
+    envs."""
     import gymnasium as gym
     import jax
     import jax.numpy as jnp
 
     from envs import pusht as P
+    from experiments.bench.harness import device_label
 
     to, na = policy.obs_horizon, policy.action_horizon
 
@@ -224,10 +226,9 @@ def run_dp(policy: Any, params: Any, label: str, n_envs: int, args: argparse.Nam
     finally:
         envs.close()
     wall, n_steps = policy_s + env_s, n_envs * na * rounds
-    dev = jax.devices()[0]
     return {"policy": label,
-            "obs_type": "state", "processes": n_envs, "policy_device":
-            f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "env_steps": n_steps,
+            "obs_type": "state", "processes": n_envs, "policy_device": device_label(),
+            "env_steps": n_steps,
             "wall_s": wall, "env_steps_per_s": n_steps / wall,
             "episodes_per_s_300": n_steps / wall / MAX_STEPS,
             "env_steps_per_s_env_only": n_steps / env_s, "policy_share": policy_s / wall}
@@ -258,7 +259,8 @@ def run(args: argparse.Namespace) -> dict:
     extras = [x for x in (numerics["precision"], numerics["dtype"]) if x] + sampling_words(
         **{k: v for k, v in numerics.items() if k not in ("precision", "dtype")})
     for sampler, steps in args.dp_samplers:
-        from experiments.bench.eval import DP_TRUNKS, dp_policy  # jax only for DP rows
+        # jax only for the DP rows: the env workers import this module without it
+        from experiments.bench.harness import DP_TRUNKS, dp_policy
 
         policy, params = dp_policy(args.dp_quick, sampler, steps, params, trunk=args.trunk,
                                    **numerics)

@@ -7,8 +7,8 @@ One policy call is `vmap(policy.act)` over `--batch` observation histories (Push
 keypoint observations, 2 steps), jitted on JAX's default device: the whole sampler (DDIM or
 DDPM steps of the network) and the returned chunk of 2-d target actions (8 at paper size). This is
 the call a robot makes at batch 1, that the original env's benchmark makes at batch 16 (one
-window per env process, `bench_pusht_original --dp-samplers`), and that the MJX eval loop
-makes over thousands of envs (`bench_eval`). The policy is `bench_eval`'s (DP-T or
+window per env process, `bench.original_env --dp-samplers`), and that the MJX eval loop
+makes over thousands of envs (`bench.eval`). The policy is `harness.dp_policy`'s (DP-T or
 DP-Wavelet at the paper's Push-T size, freshly initialised: the time does not depend on the
 weights).
 
@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -45,15 +44,20 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from experiments.bench.eval import dp_label, dp_policy
-from experiments.common import (
+from experiments.bench.harness import (
     benchmark_main,
+    device_label,
+    dp_label,
+    dp_policy,
+    time_calls,
+    timed,
+)
+from experiments.cli import (
     numerics_flags,
     numerics_label_of,
     positive_int,
     sampler_arg,
     sampling_numerics,
-    time_calls,
     trunk_flag,
 )
 
@@ -134,9 +138,7 @@ def time_option_sets(policy: Any, params: Any, batch: int, option_sets: list[dic
     for opts in option_sets:
         try:
             call = policy_call(policy, params, batch, key, opts)
-            t0 = time.perf_counter()
-            out = jax.block_until_ready(call())
-            first = time.perf_counter() - t0
+            out, first = timed(call)
             check(out)
         except Exception as e:  # noqa: BLE001 - XLA's errors vary by option and backend
             msg = " ".join(str(e).split())
@@ -152,9 +154,7 @@ def time_option_sets(policy: Any, params: Any, batch: int, option_sets: list[dic
     for _ in range(rounds):
         for call, res in zip(calls, results):
             for _ in range(repeats if call is not None else 0):
-                t0 = time.perf_counter()
-                jax.block_until_ready(call())
-                res["times"].append(time.perf_counter() - t0)
+                res["times"].append(timed(call)[1])
     for res in results:
         ts = res.pop("times", None)
         if ts:
@@ -184,9 +184,8 @@ def run(args: argparse.Namespace) -> dict:
                                                args.rounds, key)
                 for opts, t in zip(option_sets, results):
                     rows.append(_row(rows, f"{sampler}-{steps}", impl, b, opts, t))
-    dev = jax.devices()[0]
     numerics.pop("attn_impl")
-    return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+    return {"device": device_label(),
             "policy": dp_label(args.trunk, args.quick, params), **numerics,
             "attn_impls": list(args.attn_impl), "repeats": args.repeats,
             "rounds": args.rounds, "xla_options": [options_label(o) for o in option_sets],

@@ -1,10 +1,10 @@
-"""Where an evaluation rollout's device time goes: policy sampling vs the MJX env step.
+"""Where an evaluation rollout's kernel time goes: policy sampling vs the MJX env step.
 
     python -m experiments.bench.profile_eval                        # DP-T DDIM-10, 16,384 envs
     python -m experiments.bench.profile_eval --n-envs 4096 --samplers ddim-10 ddpm-100
     python -m experiments.bench.profile_eval --quick --n-envs 8 --steps 8   # tiny CPU check
 
-For each (envs, sampler) the program `bench_eval` times (`wpjax.evaluate.make_rollout`: Push-T
+For each (envs, sampler) the program `bench.eval` times (`wpjax.evaluate.make_rollout`: Push-T
 with DP-T, or with `--trunk dp-wavelet` DP-Wavelet, at the paper's size in the loop, policy
 called every 8 control steps) is compiled,
 warmed up, then run once under `jax.profiler.trace` (`experiments.bench.profiling` says how kernels
@@ -20,7 +20,7 @@ steps under `env`; reset and bookkeeping are "other". Kernel time is summed:
 
 Times are ms per control step of all envs (kernel sums; kernels on different streams may
 overlap). Command buffers are turned off as in `profile_train` (`--command-buffers` keeps
-them), so the traced wall time is longer than `bench_eval`'s. Tables are printed and, with
+them), so the traced wall time is longer than `bench.eval`'s. Tables are printed and, with
 `--out`, saved as profile_eval.{md,json}.
 """
 
@@ -33,7 +33,7 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
-from experiments.bench.eval import dp_label, dp_policy
+from experiments.bench.harness import benchmark_main, device_label, dp_label, dp_policy
 from experiments.bench.profiling import (
     add_trace_flags,
     breakdown,
@@ -44,8 +44,7 @@ from experiments.bench.profiling import (
     step_row,
     traced_run,
 )
-from experiments.common import (
-    benchmark_main,
+from experiments.cli import (
     numerics_flags,
     numerics_label_of,
     sampler_arg,
@@ -113,8 +112,7 @@ def run(args: argparse.Namespace) -> dict:
             print(f"{n:6d} envs {r['sampler']:9s} step {r['step_ms']:.2f} ms wall, kernels "
                   f"{r['kernel_ms_per_step']:.2f} ms ({100 * pol / r['kernel_ms_per_step']:.0f}% "
                   f"policy)", flush=True)
-    dev = jax.devices()[0]
-    return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+    return {"device": device_label(),
             "policy": dp_label(args.trunk, args.quick, params),
             **sampling_numerics(args),
             "command_buffers": bool(args.command_buffers), "rows": rows}
@@ -143,7 +141,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
     trunk_flag(p, "--trunk")
     numerics_flags(p)
-    add_trace_flags(p, "the rollout as bench_eval runs it")
+    add_trace_flags(p, "the rollout as bench.eval runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
     return p
 

@@ -1,10 +1,10 @@
-"""Where a train step's device time goes: a kernel-time profile of bench_train's cases.
+"""Where a train step's kernel time goes: a profile of bench.train's cases.
 
     python -m experiments.bench.profile_train                        # all four, paper configs
     python -m experiments.bench.profile_train --only WaveletNet DP-Wavelet --depth 4
     python -m experiments.bench.profile_train --quick --chunk 2      # tiny CPU check
 
-For each case the engine's vmapped, scanned `train_chunk` (one seed, as in `bench_train`) is
+For each case the engine's vmapped, scanned `train_chunk` (one seed, as in `bench.train`) is
 compiled once, warmed up, then run under `jax.profiler.trace`. The trace's device plane
 (`/device:GPU:0`; on CPU the XLA thunk events of `/host:CPU`) gives every kernel's duration
 and its HLO instruction; the optimised HLO maps each instruction to the JAX name stack of
@@ -20,7 +20,7 @@ can exceed wall time); "step ms" is the traced chunk's wall time per step. On a 
 records runs of kernels as command buffers (CUDA graphs), whose traces carry no per-kernel
 instruction names; the profile therefore turns them off (`--xla_gpu_enable_command_buffer=`)
 unless `--command-buffers` is given. Without them every kernel is a separate launch, so "step
-ms" is then longer than bench_train's step (the kernel times are the same). Tables are
+ms" is then longer than bench.train's step (the kernel times are the same). Tables are
 printed and, with `--out`, saved as profile_train.{md,json} (the raw trace stays in
 `--trace-dir` when given).
 """
@@ -33,6 +33,14 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from experiments.bench.harness import (
+    benchmark_main,
+    compile_train_chunks,
+    device_label,
+    selected_train_cases,
+    synthetic_dataset,
+    with_conv_impl,
+)
 from experiments.bench.profiling import (
     NO_COMMAND_BUFFERS,
     add_trace_flags,
@@ -45,8 +53,6 @@ from experiments.bench.profiling import (
     traced_run,
     without_command_buffers,
 )
-from experiments.bench.train import selected_cases, synthetic_dataset, with_conv_impl
-from experiments.common import benchmark_main
 from wpjax.train import make_train
 
 __all__ = ["NO_COMMAND_BUFFERS", "classify", "op_names", "without_command_buffers", "main"]
@@ -71,11 +77,11 @@ def profile_case(policy_cfg, train_cfg, obs_dim: int, action_dim: int, *, make_p
     ds = synthetic_dataset(obs_dim, action_dim)
     trainer = make_train(make_policy(policy_cfg), train_cfg, ds)
     states = trainer.init_states(jnp.stack([jax.random.PRNGKey(0)]))
-    # The engine's own program, bench_train's, compiled once (with `--command-buffers`, a
-    # persistent compilation cache shared with a bench_train run makes it a cache hit;
+    # The engine's own program, bench.train's, compiled once (with `--command-buffers`, a
+    # persistent compilation cache shared with a bench.train run makes it a cache hit;
     # without, the XLA flags differ and it compiles anew): the executable that runs is the
     # one whose optimised HLO names its kernels.
-    run_chunk, compiled = trainer.compile_train_chunks(states, chunk)
+    run_chunk, compiled = compile_train_chunks(trainer, states, chunk)
     names = op_names(compiled.as_text())
     states, m = run_chunk(states)  # warm-up
     jax.block_until_ready(m)
@@ -95,7 +101,7 @@ def run(args: argparse.Namespace) -> dict:
     """Profile every selected case; returns {"device", "rows"}."""
     keep_command_buffers(args.command_buffers)
     rows = []
-    for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
+    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.quick, args.only):
         tdir = str(Path(args.trace_dir) / name) if args.trace_dir else None
         if args.conv_impl is not None:
             pcfg = with_conv_impl(pcfg, args.conv_impl)
@@ -107,8 +113,7 @@ def run(args: argparse.Namespace) -> dict:
         print(f"{group:12s} {name:11s} step {r['step_ms']:.2f} ms, kernels "
               f"{r['kernel_ms_per_step']:.2f} ms ({r['kernels_per_step']:.0f} per step)",
               flush=True)
-    dev = jax.devices()[0]
-    return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "rows": rows}
+    return {"device": device_label(), "rows": rows}
 
 
 def to_markdown(result: dict, top: int = 12) -> str:
@@ -126,12 +131,12 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny configs instead of the paper's")
     p.add_argument("--chunk", type=int, default=20,
-                   help="optimiser steps in the traced chunk (bench_train's default, 20)")
+                   help="optimiser steps in the traced chunk (bench.train's default, 20)")
     p.add_argument("--only", nargs="+", default=None,
                    help="subset of trunks: MinGPT WaveletNet DP-T DP-Wavelet")
     p.add_argument("--conv-impl", choices=["conv", "matmul"], default=None, dest="conv_impl",
                    help="dilated-conv implementation of the wavelet trunks (default: the presets')")
-    add_trace_flags(p, "the step as bench_train runs it")
+    add_trace_flags(p, "the step as bench.train runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_train.{md,json}")
     return p
 

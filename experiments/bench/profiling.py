@@ -20,11 +20,12 @@ import glob
 import os
 import re
 import tempfile
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
+
+from experiments.bench.harness import timed
 
 _INSTR = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name="([^"]*)"')
 # the outermost Flax module of a name stack: `Name`, or `jvp(Name)` / `transpose(jvp(Name))`
@@ -103,9 +104,7 @@ def traced_run(fn: Callable[[], Any], trace_dir: str | None = None) -> tuple[flo
     Returns (wall seconds, kernel events of the run)."""
     tdir = trace_dir or tempfile.mkdtemp(prefix="wpjax-profile-")
     with jax.profiler.trace(tdir):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        wall = time.perf_counter() - t0
+        _, wall = timed(fn)
     return wall, kernel_events(tdir)
 
 

@@ -19,126 +19,35 @@ synthetic (random episodes of the right shapes): throughput does not depend on t
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import time
-from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import jax
-import numpy as np
-
-from experiments.common import benchmark_main
-from wpjax import data as wdata
-from wpjax.algos import bet, diffusion
-from wpjax.algos.base import param_count
-from wpjax.train import TrainConfig, make_train
-
-
-def synthetic_dataset(obs_dim: int, action_dim: int, *, episodes: int = 20, length: int = 120,
-                      seed: int = 0) -> wdata.EpisodeDataset:
-    """Random episodes of the given dims: obs (E*L, obs_dim), action (E*L, action_dim)."""
-    rng = np.random.default_rng(seed)
-    n = episodes * length
-    return wdata.EpisodeDataset.create(
-        rng.normal(size=(n, obs_dim)).astype(np.float32),
-        rng.uniform(-1, 1, size=(n, action_dim)).astype(np.float32),
-        np.arange(1, episodes + 1, dtype=np.int64) * length,
-    )
-
-
-def cases(quick: bool) -> list[tuple[str, str, object, TrainConfig, int, int]]:
-    """(group, name, policy config, train config, obs_dim, action_dim) for each benchmark."""
-    if quick:
-        bet_cfgs = [("MinGPT", bet.quick()), ("WaveletNet", bet.quick_wavelet())]
-        dp_cfgs = [("DP-T", diffusion.quick()), ("DP-Wavelet", diffusion.quick_wavelet())]
-        bet_train = dataclasses.replace(TrainConfig.quick(), batch_size=8)
-        dp_train = dataclasses.replace(TrainConfig.quick(), batch_size=8, ema=True)
-    else:
-        bet_cfgs = [("MinGPT", bet.kitchen()), ("WaveletNet", bet.kitchen_wavelet())]
-        dp_cfgs = [("DP-T", diffusion.pusht()), ("DP-Wavelet", diffusion.pusht_wavelet())]
-        bet_train = TrainConfig.bet_kitchen()
-        dp_train = TrainConfig.dp_pusht()
-    out = [("BeT kitchen", n, c, bet_train, 30, 9) for n, c in bet_cfgs]
-    out += [("DP Push-T", n, c, dp_train, 20, 2) for n, c in dp_cfgs]
-    return out
-
-
-def selected_cases(quick: bool, only: Sequence[str] | None = None) -> Iterator[tuple]:
-    """`cases(quick)` restricted to the trunk names in `only` (all when None), each with the
-    policy factory of its group: (group, name, policy config, train config, obs_dim,
-    action_dim, make_policy)."""
-    for group, name, pcfg, tcfg, od, ad in cases(quick):
-        if only and name not in only:
-            continue
-        make = bet.make_policy if group.startswith("BeT") else diffusion.make_policy
-        yield group, name, pcfg, tcfg, od, ad, make
-
-
-def time_case(policy_cfg, train_cfg: TrainConfig, obs_dim: int, action_dim: int, *,
-              make_policy, chunk: int, repeats: int, seeds: int = 1,
-              compile_only: bool = False) -> dict:
-    """Compile once, then time `repeats` chunks of `chunk` steps (`seeds` vmapped seeds).
-
-    `compile_only`: compile the program without running it (fills a persistent compilation
-    cache; no device memory for activations) and report only `compile_s`."""
-    ds = synthetic_dataset(obs_dim, action_dim)
-    policy = make_policy(policy_cfg)
-    trainer = make_train(policy, train_cfg, ds)
-    states = trainer.init_states(jax.random.split(jax.random.PRNGKey(0), seeds))
-    row = {"params": param_count(jax.tree.map(lambda x: x[0], states.params["net"])),
-           "batch": train_cfg.batch_size, "seeds": seeds}
-    t0 = time.perf_counter()
-    if compile_only:
-        trainer.lower_train_chunks(states, chunk).compile()
-        nan = float("nan")
-        return {**row, "compile_s": time.perf_counter() - t0, "ms_per_step": nan,
-                "samples_per_s": nan, "final_loss": nan}
-    states, m = trainer.train_chunks(states, chunk)
-    jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        states, m = trainer.train_chunks(states, chunk)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    step_s = float(np.median(times)) / chunk
-    return {
-        **row,
-        "compile_s": compile_s,
-        "ms_per_step": 1e3 * step_s,
-        "samples_per_s": seeds * train_cfg.batch_size / step_s,
-        "final_loss": float(np.asarray(m["loss"]).mean()),
-    }
-
-
-def with_conv_impl(policy_cfg, impl: str):
-    """`policy_cfg` with its trunk's conv implementation set (trunks without convs unchanged)."""
-    if not hasattr(policy_cfg.trunk, "conv_impl"):
-        return policy_cfg
-    return dataclasses.replace(policy_cfg,
-                               trunk=dataclasses.replace(policy_cfg.trunk, conv_impl=impl))
+from experiments.bench.harness import (
+    benchmark_main,
+    device_label,
+    selected_train_cases,
+    time_train_case,
+    with_conv_impl,
+)
 
 
 def run(args: argparse.Namespace) -> dict:
     """Run every case; returns {"device": ..., "rows": [...]}."""
     rows = []
-    for group, name, pcfg, tcfg, od, ad, make in selected_cases(args.quick, args.only):
+    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.quick, args.only):
         has_convs = hasattr(pcfg.trunk, "conv_impl")
         impls = (args.conv_impl or [pcfg.trunk.conv_impl]) if has_convs else [None]
         for impl in impls:
             cfg = pcfg if impl is None else with_conv_impl(pcfg, impl)
-            r = time_case(cfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
-                          repeats=args.repeats, seeds=args.seeds,
-                          compile_only=args.compile_only)
+            r = time_train_case(cfg, tcfg, od, ad, make_policy=make, chunk=args.chunk,
+                                repeats=args.repeats, seeds=args.seeds,
+                                compile_only=args.compile_only)
             r.update(group=group, name=name, conv_impl=impl)
             rows.append(r)
             print(f"{group:12s} {_label(r):24s} {r['samples_per_s']:10.0f} samples/s "
                   f"({r['ms_per_step']:.2f} ms/step, batch {r['batch']} x {r['seeds']} seeds, "
                   f"{r['params'] / 1e6:.2f} M params, compile {r['compile_s']:.0f} s)",
                   flush=True)
-    dev = jax.devices()[0]
-    return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "rows": rows}
+    return {"device": device_label(), "rows": rows}
 
 
 def _label(r: dict) -> str:

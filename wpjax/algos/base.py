@@ -20,7 +20,6 @@ __all__ = [
     "wavelet_aux_losses",
     "check_obs_history",
     "check_batch",
-    "param_count",
 ]
 
 
@@ -133,8 +132,3 @@ def check_batch(batch: Any, min_steps: int) -> None:
 def check_obs_history(obs_history: jax.Array, obs_horizon: int, obs_dim: int) -> None:
     """Raise ValueError unless obs_history is UNBATCHED (obs_horizon, obs_dim)."""
     check_shape("obs_history", obs_history, (obs_horizon, obs_dim), "(obs_horizon, obs_dim)")
-
-
-def param_count(tree: Any) -> int:
-    """Total number of scalars in a pytree."""
-    return int(sum(x.size for x in jax.tree.leaves(tree)))
