@@ -10,9 +10,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # Most of the suite's time is XLA compiling small programs for the CPU. LLVM's optimisation
 # level sets how fast the compiled code runs (XLA uses no fast-math at any level), and the
-# tests run little compiled work, so they compile at -O0: three whole-suite runs took 14:16,
-# 16:01 and 17:46 against 17:31-21:54 at the default (same 2-core machine, 2026-12-14/15;
-# noisy). A level set in XLA_FLAGS by the caller wins.
+# tests run little compiled work, so they compile at -O0, which makes the whole suite faster
+# (BENCHMARKS.md, "CPU: quick presets and the test suite"). A level set in XLA_FLAGS by the
+# caller wins.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join(
         filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0"]))
