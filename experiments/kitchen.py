@@ -536,10 +536,12 @@ def run(args: argparse.Namespace) -> Path:
 def plot_results(run_dir: Path, results: dict, orders_by: dict, orders_demo: Any,
                  curves: dict, top_k: int) -> None:
     """Bar charts of T1..T5 (main and ablation), most frequent task orders, training curves."""
-    def series(ms):
-        return {METHOD_NAMES[m]: ([results[m][c].mean() for c in T_COLS],
-                                  [results[m][c].std(ddof=1) if len(results[m][c]) > 1 else 0.0
-                                   for c in T_COLS]) for m in ms}
+    def series(ms):  # {method: (means, sample stds) over seeds of T1..T5}
+        out = {}
+        for m in ms:
+            cols = [stats.mean_std(results[m][c]) for c in T_COLS]
+            out[METHOD_NAMES[m]] = ([float(a) for a, _ in cols], [float(s) for _, s in cols])
+        return out
 
     main = [m for m in MAIN_METHODS if m in results]
     abl = [m for m in ("wavelet_bet",) + ABLATION_METHODS if m in results
@@ -547,10 +549,10 @@ def plot_results(run_dir: Path, results: dict, orders_by: dict, orders_demo: Any
     for name, ms in (("t_bars", main), ("t_bars_ablation", abl)):
         if ms:
             plots.plot_bars(list(T_COLS), series(ms), run_dir / f"{name}.png",
-                             ylabel="P(at least N tasks)",
-                             title="MJX kitchen: mean ± std over seeds",
-                             reference={f"{PAPER_LABEL[m]} paper": [v[0] for v in PAPER_T[m]]
-                                        for m in ms})
+                            ylabel="P(at least N tasks)",
+                            title="MJX kitchen: mean ± std over seeds",
+                            reference={f"{PAPER_LABEL[m]} paper": [v[0] for v in PAPER_T[m]]
+                                       for m in ms})
     title = "most frequent task orders (b t l s h m k), all seeds pooled"
     counts = {METHOD_NAMES[m]: order_counts(orders_by[m]) for m in MAIN_METHODS if m in orders_by}
     if orders_demo is not None:
@@ -562,7 +564,7 @@ def plot_results(run_dir: Path, results: dict, orders_by: dict, orders_demo: Any
               if m in orders_by}
     if counts:
         plots.plot_top_sequences(counts, run_dir / "task_orders_ablation.png", k=top_k,
-                                  title=title)
+                                 title=title)
     plots.plot_training_curves(curves, run_dir / "training_curves.png")
 
 

@@ -370,7 +370,7 @@ def run(args: argparse.Namespace) -> Path:
 
     plots.plot_training_curves(curves, run_dir / "training_curves.png")
     plots.plot_histogram({METHOD_NAMES[m]: results[m]["max_coverage"] for m in methods},
-                          run_dir / "coverage_histogram.png", xlabel="max coverage per episode")
+                         run_dir / "coverage_histogram.png", xlabel="max coverage per episode")
     for method in methods:
         states = results[method]["states"]  # (seeds, n_record, T+1, 5): first seed's episodes
         first = jax.tree.map(lambda a: np.asarray(a)[0], states)

@@ -435,7 +435,7 @@ def run_program(
         losses = [list(v) for v in got["meta"]["losses"]]
     t0 = time.time()
     for i in cli.progress(range(done, chunks), desc="sweep chunks", enabled=progress,
-                             initial=done, total=chunks):
+                          initial=done, total=chunks):
         states, m = sharding.sweep_map(chunk_fn, (tree, states), mesh=mesh)
         losses.append([float(x) for x in np.asarray(sharding.to_host(m["loss"]))])
         if mgr is not None:
@@ -528,9 +528,9 @@ def sweep_table(rows: Sequence[Mapping[str, Any]], spec: SweepSpec,
     for r in rows:
         groups.setdefault(tuple(r.get(n) for n in names), []).append(r)
     t = Table(f"Sweep ({len(spec.seeds)} seeds per configuration)", list(metrics),
-                     row_header="Configuration", digits=4,
-                     note="mean ± sample std (ddof=1) over seeds; score = mean max reward per "
-                          "episode, success = success rate.")
+              row_header="Configuration", digits=4,
+              note="mean ± sample std (ddof=1) over seeds; score = mean max reward per "
+                   "episode, success = success rate.")
     for key, rs in groups.items():
         t.add(_label(dict(zip(names, key))), {m: [r[m] for r in rs] for m in metrics})
     return t
