@@ -1,8 +1,8 @@
 """Time `wpjax.lifting` analyze+synthesize against PyWavelets and jaxwt, and GPU bytes/s
 against bandwidth.
 
-    python -m experiments.bench_lifting                 # (256, 1024, 64), 4 levels, CPU + pywt
-    python -m experiments.bench_lifting --no-pywt       # e.g. on a GPU
+    python -m experiments.bench.lifting                 # (256, 1024, 64), 4 levels, CPU + pywt
+    python -m experiments.bench.lifting --no-pywt       # e.g. on a GPU
 
 The baselines time the same round trip (wavedec + waverec, same wavelet, levels, data and time
 axis) for Haar and db2, next to wpjax's periodization rows: PyWavelets (NumPy/C, on the host)
@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import benchmark_main, time_calls
+from experiments.bench.harness import benchmark_main, device_label, time_calls
 from wpjax import lifting
 
 # Datasheet HBM bandwidth (bytes/s) by jax device_kind substring.
@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                 row["speedup_vs_jaxwt"] = jsec / sec
             rows.append(row)
     header = {
-        "device": f"{device.platform}:{getattr(device, 'device_kind', '')}",
+        "device": device_label(device),
         "shape": shape,
         "levels": args.levels,
         "timer": f"device loop of {args.loop}" if args.loop > 0 else "host, per call",
