@@ -133,9 +133,10 @@ def test_the_check_catches_an_upward_import_and_an_unplaced_module(table):
     inside = "\ndef f():\n    from experiments.bench import train\n"  # a late import counts
     sideways = {**sources, "experiments/bench/eval.py": sources["experiments/bench/eval.py"]
                 + inside}
+    bench = dict((line, floor) for floor, line in table)["experiments/bench/*.py"]
     assert violations(sideways, table) == [
-        "experiments/bench/eval.py (floor 12) imports experiments/bench/train.py (floor 12): "
-        "a module imports only lower floors"]
+        f"experiments/bench/eval.py (floor {bench}) imports experiments/bench/train.py "
+        f"(floor {bench}): a module imports only lower floors"]
     new = {**sources, "wpjax/extra.py": "import numpy\n"}
     assert violations(new, table) == [
         "wpjax/extra.py: on no floor of ARCHITECTURE.md's table; add a line"]

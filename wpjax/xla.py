@@ -2,9 +2,9 @@
 
 On XLA's CPU backend (jaxlib 0.10), `xla_cpu_use_fusion_emitters=False` makes MJX env programs
 (expert rollouts, bare env stepping) run faster, while it makes training programs compile
-3-6x slower and run 5-20% slower (BENCHMARKS.md, "CPU: XLA's fusion emitters"). A process-wide
-XLA_FLAGS setting cannot serve both, so `env_jit` passes the option to the one program it
-compiles. It is a no-op on other backends and on jaxlib >= 0.11, which no longer has the
+3-6x slower and run 5-20% slower (BENCHMARKS.md, "CPU: quick presets and the test suite"). A
+process-wide XLA_FLAGS setting cannot serve both, so `env_jit` passes the option to the one
+program it compiles. It is a no-op on other backends and on jaxlib >= 0.11, which no longer has the
 option (and rejects unknown ones).
 """
 
