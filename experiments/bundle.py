@@ -23,7 +23,6 @@ RESULTS.md.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import shutil
@@ -36,6 +35,7 @@ import jax
 import numpy as np
 
 from experiments import claims as C
+from experiments import plots
 from wpjax import stats
 
 SCHEMA = 1
@@ -244,38 +244,6 @@ def render_table_md(
     return "\n".join(lines) + "\n"
 
 
-def _plot_curves(curves: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]],
-                 method_names: Mapping[str, str], title: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    metrics = list(curves)
-    ncols = min(3, len(metrics))
-    nrows = math.ceil(len(metrics) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.0 * ncols, 3.0 * nrows), squeeze=False)
-    methods = list(dict.fromkeys(m for per in curves.values() for m in per))
-    colours = {m: f"C{i % 10}" for i, m in enumerate(methods)}
-    for ax, metric in zip(axes.ravel(), metrics):
-        for m, c in curves[metric].items():
-            v = c["values"]
-            ax.plot(c["steps"], v.mean(0), color=colours[m], label=method_names.get(m, m))
-            ax.fill_between(c["steps"], v.min(0), v.max(0), color=colours[m], alpha=0.2,
-                            linewidth=0)
-        ax.set_title(metric, fontsize=9)
-        ax.set_xlabel("training step", fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.legend(fontsize=7)
-    for ax in axes.ravel()[len(metrics):]:
-        ax.set_axis_off()
-    fig.suptitle(f"{title}: learning curves (line: mean over seeds, band: min..max)",
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90, metadata={"Software": None})
-    plt.close(fig)
-
-
 # ----------------------------------------------------------------------------- JSON
 
 
@@ -440,7 +408,8 @@ def write_bundle(
         (tmp / TABLE_FILE).write_text(table_md, encoding="utf-8")
         (tmp / PER_SEED_FILE).write_text(_dump(per_seed_doc) + "\n", encoding="utf-8")
         if curve_data:
-            _plot_curves(curve_data, method_names, title, tmp / CURVES_FILE)
+            plots.plot_learning_curves(curve_data, tmp / CURVES_FILE, title=title,
+                                       names=method_names)
         if gif_path is not None:
             shutil.copyfile(gif_path, tmp / GIF_FILE)
         manifest = {

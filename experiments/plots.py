@@ -1,4 +1,5 @@
-"""The experiments' figures: training curves, histograms, grouped bars, task orders, sweeps.
+"""The experiments' figures: training and learning curves, histograms, grouped bars, task orders,
+sweeps.
 
 Each function draws one PNG with matplotlib's Agg backend and returns its path (the
 figure helpers and rollout strips / GIFs are the library's, `wpjax.viz`).
@@ -6,6 +7,7 @@ figure helpers and rollout strips / GIFs are the library's, `wpjax.viz`).
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -52,6 +54,55 @@ def plot_training_curves(
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
     return save_figure(fig, path)
+
+
+def plot_learning_curves(
+    curves: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    path: str | os.PathLike,
+    *,
+    title: str = "",
+    names: Mapping[str, str] | None = None,
+    dpi: int = 90,
+) -> Path:
+    """One panel per metric, one line per method: the mean over seeds with a band min..max.
+
+    curves: {metric: {method: {'steps': (K,), 'values': (n_seeds, K)}}} (the evaluation
+    curves of `wpjax.train.fit`, as `experiments.protocol.curve_series` lays them out);
+    names: display names of the methods. The PNG holds no software/date metadata, so the same
+    curves give the same bytes.
+    """
+    plt = pyplot()
+    names = names or {}
+    metrics = list(curves)
+    if not metrics:
+        raise ValueError("curves must hold at least one metric")
+    ncols = min(3, len(metrics))
+    nrows = math.ceil(len(metrics) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.0 * ncols, 3.0 * nrows), squeeze=False)
+    methods = list(dict.fromkeys(m for per in curves.values() for m in per))
+    colours = {m: f"C{i % 10}" for i, m in enumerate(methods)}
+    for ax, metric in zip(axes.ravel(), metrics):
+        for m, c in curves[metric].items():
+            v = np.asarray(c["values"], np.float64)
+            steps = np.asarray(c["steps"])
+            ax.plot(steps, v.mean(0), color=colours[m], label=names.get(m, m), marker=".")
+            ax.fill_between(steps, v.min(0), v.max(0), color=colours[m], alpha=0.2,
+                            linewidth=0)
+        ax.set_title(metric, fontsize=9)
+        ax.set_xlabel("training step", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[len(metrics):]:
+        ax.set_axis_off()
+    head = f"{title}: learning curves" if title else "learning curves"
+    fig.suptitle(f"{head} (line: mean over seeds, band: min..max)", fontsize=9)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(p, dpi=dpi, metadata={"Software": None})
+    plt.close(fig)
+    return p
 
 
 def plot_histogram(
