@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments import original_pusht
 from experiments.cli import (
     numerics_flags,
     positive_int,
@@ -52,36 +53,15 @@ from experiments.cli import (
     trunk_flag,
 )
 
-ENV_ID = "gym_pusht/PushT-v0"
-MAX_STEPS = 300
+MAX_STEPS = original_pusht.MAX_STEPS
 GOAL = np.array([256.0, 256.0])
-PUSHT_HINT = (
-    "gym-pusht is not importable. Install it (not a wpjax dependency): "
-    "`pip install gym-pusht` (pulls gymnasium, pymunk, cffi, pygame, shapely, opencv-python). "
-    "Where pip cannot reach the internet, carry the wheels listed in docs/performance.md "
-    "(opencv-python-headless, if already there, serves as cv2)."
-)
-
-
-def _quiet_env() -> None:
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+PUSHT_HINT = original_pusht.HINT
+make_env = original_pusht.make_env
 
 
 def pusht_available() -> bool:
     """Whether gym_pusht can be found (without importing pygame)."""
     return importlib.util.find_spec("gym_pusht") is not None
-
-
-def make_env(obs_type: str) -> Any:
-    """The registered gym-pusht env with its wrappers (TimeLimit 300 etc.)."""
-    _quiet_env()
-    try:
-        import gym_pusht  # noqa: F401  (registers the env id)
-        import gymnasium as gym
-    except ImportError as e:
-        raise ImportError(f"{PUSHT_HINT} ({e})") from e
-    return gym.make(ENV_ID, obs_type=obs_type)
 
 
 def positions(obs: Any, obs_type: str) -> tuple[np.ndarray, np.ndarray]:
@@ -354,7 +334,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     """Run and print (optionally save) the table."""
     args = parser().parse_args(argv)
-    _quiet_env()
+    original_pusht.quiet_env()
     result = run(args)
     table = to_markdown(result)
     print(table)
