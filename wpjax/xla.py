@@ -62,4 +62,6 @@ def env_jit(fun: Callable, **jit_kwargs: Any) -> Callable:
     def call(*args: Any, **kwargs: Any) -> Any:
         return (top if _top_level() else plain)(*args, **kwargs)
 
+    # ahead-of-time lowering (`call.lower(*args).compile()`) of the program a call would run
+    call.lower = lambda *args, **kwargs: (top if _top_level() else plain).lower(*args, **kwargs)
     return call
