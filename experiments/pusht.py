@@ -26,6 +26,7 @@ import functools
 import json
 import sys
 import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,14 +36,15 @@ import numpy as np
 
 from envs import pusht as P
 from envs import pusht_expert
-from experiments import cli, plots, rundir
+from experiments import claims as C
+from experiments import cli, original_pusht, plots, protocol, rundir
 from experiments.tables import Cell, Table
 from wpjax import data as wdata
 from wpjax import viz
 from wpjax.algos import diffusion
 from wpjax.nn import DPWaveletConfig, TDiffConfig
 from wpjax.nn.blocks import GELUS
-from wpjax.train import TrainConfig, fit
+from wpjax.train import TrainConfig
 
 METHOD_NAMES = {"dp_t": "DP-Transformer", "dp_wavelet": "DP-Wavelet"}
 # The paper's Table 3 (Push-T column), mean ± std over 3 seeds, on the original env and data.
@@ -66,8 +68,18 @@ class PushTPreset:
     # DiffusionConfig.inference_gelu of the evaluation, for the trunks that have a `gelu` field
     # (DP-T, DP-Wavelet; None: the trained erf form)
     eval_gelu: str | None = None
+    precompile: bool = False  # compile the evaluation programs while training runs (GPU)
     expert_batch: int = 32
     n_record: int = 4
+    # learning curves (experiments.protocol): every `curve_every` steps (and at the last) the
+    # EMA params on `n_curve_envs` random starts per seed with the curve sampler; None: none
+    curve_every: int | None = None
+    n_curve_envs: int = 256
+    curve_sampler: str = "ddim"
+    curve_steps: int = 10
+    # also evaluate each trained policy on the original env (gym-pusht), the protocol's starts
+    original_env: bool = False
+    budget: protocol.Budget | None = None  # the table presets' time budget (gpu, cpu)
 
     def policy_config(self, method: str) -> diffusion.DiffusionConfig:
         """Training config of `method` ('dp_t' or 'dp_wavelet')."""
@@ -120,7 +132,8 @@ def paper(steps: int = 100_000) -> PushTPreset:
 
 
 def tiny() -> PushTPreset:
-    """Seconds-scale smoke test used by the test suite: 4 steps, 4 + 2 envs, DDIM-2."""
+    """Seconds-scale smoke test used by the test suite: 4 steps, 4 + 2 envs, DDIM-2, curve
+    points at steps 2 and 4 on 3 envs."""
     small = dict(horizon=8, n_obs_steps=2, n_layer=1, n_head=1, n_emb=8)
     horizons = dict(horizon=8, n_obs_steps=2, n_action_steps=4)
     return PushTPreset(
@@ -133,13 +146,17 @@ def tiny() -> PushTPreset:
                 diffusion.quick(), trunk=DPWaveletConfig.quick(**small), **horizons)),
         ),
         train=dataclasses.replace(TrainConfig.quick(), steps=4, batch_size=8, log_every=2,
-                                  ckpt_every=4, ema=True),
+                                  ckpt_every=2, ema=True),
         n_eval_envs=4,
         n_protocol=2,
         eval_sampler="ddim",
         eval_steps=2,
         expert_batch=2,
         n_record=1,
+        curve_every=2,
+        n_curve_envs=3,
+        curve_sampler="ddim",
+        curve_steps=2,
     )
 
 
@@ -191,59 +208,88 @@ def _batched_reset(env: P.PushT) -> Any:
     return env_jit(jax.vmap(env.reset_to_state))
 
 
+def eval_starts(n_envs: int, n_protocol: int, *, key: jax.Array) -> jax.Array:
+    """(n_envs + n_protocol, 5) starts: `n_envs` random ones drawn from `key` (the original's
+    distribution), then the original protocol's first `n_protocol`."""
+    random_starts = jax.vmap(lambda k: P.sample_initial_state(key=k))(
+        jax.random.split(key, n_envs))
+    return jnp.concatenate([random_starts, protocol_starts(n_protocol)])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RolloutProgram:
+    """One rollout program of one policy, compiled once and reused: every seed's params
+    (leading seed axis) from the same `starts` (n, 5); `__call__(params, key)` -> Records of
+    (n_seeds, n)."""
+
+    env: P.PushT
+    fn: Callable[..., Any]
+    starts: jax.Array
+
+    def init_state(self) -> Any:
+        return _batched_reset(self.env)(self.starts)
+
+    def __call__(self, params: Any, key: jax.Array) -> Any:
+        return jax.device_get(self.fn(params, key, self.init_state()))
+
+    def precompile(self, params_like: Any, key: jax.Array) -> protocol.Precompiled:
+        """Lower and compile the program (and the batched reset) in a background thread, for
+        parameters shaped as `params_like` (ShapeDtypeStructs with the seed axis)."""
+        def build() -> None:
+            init = jax.eval_shape(self.init_state)
+            protocol.lower_and_compile(_batched_reset(self.env), self.starts)
+            protocol.lower_and_compile(self.fn, params_like, key, init)
+
+        return protocol.Precompiled.start(build)
+
+
+def rollout_program(env: P.PushT, policy: Any, starts: jax.Array, *, n_seeds: int,
+                    n_record: int = 0) -> RolloutProgram:
+    """`make_rollout` of `policy` over `n_seeds` seeds from `starts` (n, 5): Push-T's metrics
+    (best reward = score, success ever, final max coverage) and the 5-d states of the first
+    `n_record` envs."""
+    from wpjax.evaluate import make_rollout
+
+    fn = make_rollout(env, policy, n_envs=int(starts.shape[0]), n_seeds=n_seeds,
+                      final_info_keys=("max_coverage",), success_key="success",
+                      record_states=n_record, record_fn=lambda s: s.info["state"])
+    return RolloutProgram(env=env, fn=fn, starts=starts)
+
+
+def metrics_of(rec: Any, n_envs: int) -> dict[str, np.ndarray]:
+    """Records of (n_seeds, n_envs + n_protocol) rollouts (random starts first) -> the arrays
+    of one evaluation: per-rollout 'max_reward', 'rollout_success' (n_seeds, n), per-seed
+    'score', 'success', 'protocol_score', 'protocol_success' (n_seeds,), 'max_coverage' of
+    the random starts (n_seeds * n_envs,) and the recorded 'states'."""
+    score, success = np.asarray(rec.max_reward, np.float64), np.asarray(rec.success, np.float64)
+    out = {
+        "max_reward": score,
+        "rollout_success": success,
+        "score": score[:, :n_envs].mean(axis=1),
+        "success": success[:, :n_envs].mean(axis=1),
+        "max_coverage": np.asarray(rec.final_info["max_coverage"])[:, :n_envs].reshape(-1),
+    }
+    if score.shape[1] > n_envs:
+        out["protocol_score"] = score[:, n_envs:].mean(axis=1)
+        out["protocol_success"] = success[:, n_envs:].mean(axis=1)
+    if rec.states is not None:
+        out["states"] = np.asarray(rec.states)
+    return out
+
+
 def evaluate_method(
     env: P.PushT, policy: Any, params: Any, preset: PushTPreset, *, n_envs: int, key: jax.Array
 ) -> dict[str, Any]:
-    """Roll out seed-stacked `params` on `n_envs` random + the protocol starts -> per-seed metrics.
+    """Roll out seed-stacked `params` on `n_envs` random + the protocol starts -> `metrics_of`.
 
     Both sets run in one compiled program (the random starts first); every seed sees the same
-    starts.
+    starts: the random ones from `split(key)[0]`, the policy's noise from `split(key)[1]`.
     """
-    from wpjax.evaluate import rollout_seeds
-
     k_starts, k_policy = jax.random.split(key)
-    random_starts = jax.vmap(lambda k: P.sample_initial_state(key=k))(
-        jax.random.split(k_starts, n_envs))
-    starts = jnp.concatenate([random_starts, protocol_starts(preset.n_protocol)])
-    init = _batched_reset(env)(starts)
-    rec = rollout_seeds(env, policy, params, n_envs=starts.shape[0], key=k_policy,
-                        init_state=init, final_info_keys=("max_coverage",),
-                        success_key="success", record_states=preset.n_record,
-                        record_fn=lambda s: s.info["state"])
-    rec = jax.device_get(rec)
-    score, success = np.asarray(rec.max_reward), np.asarray(rec.success, np.float64)
-    return {
-        "score": score[:, :n_envs].mean(axis=1),
-        "success": success[:, :n_envs].mean(axis=1),
-        "protocol_score": score[:, n_envs:].mean(axis=1),
-        "protocol_success": success[:, n_envs:].mean(axis=1),
-        "max_coverage": np.asarray(rec.final_info["max_coverage"])[:, :n_envs].reshape(-1),
-        "states": rec.states,
-    }
-
-
-EVAL_ARRAYS = ("score", "success", "protocol_score", "protocol_success", "max_coverage",
-               "states", "eval_seconds")
-
-
-def save_eval(path: Path, res: dict[str, Any], **meta: Any) -> Path:
-    """Write one method's evaluation (`evaluate_method`'s arrays) with the settings in `meta`
-    (n_envs, seeds, sampler, steps) as `<method>/eval.npz`: a small file that lets
-    `--resume` skip both training and evaluation, also on another machine that has only it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **{k: np.asarray(res[k]) for k in EVAL_ARRAYS},
-             **{f"meta_{k}": np.asarray(v) for k, v in meta.items()})
-    return path
-
-
-def load_eval(path: Path, **meta: Any) -> dict[str, Any] | None:
-    """`save_eval`'s arrays when `path` exists and was written with the same `meta`, else None."""
-    if not path.exists():
-        return None
-    with np.load(path) as z:
-        same = all(f"meta_{k}" in z and np.array_equal(z[f"meta_{k}"], np.asarray(v))
-                   for k, v in meta.items())
-        return {k: z[k] for k in EVAL_ARRAYS} if same else None
+    n_seeds = int(jax.tree.leaves(params)[0].shape[0])
+    prog = rollout_program(env, policy, eval_starts(n_envs, preset.n_protocol, key=k_starts),
+                           n_seeds=n_seeds, n_record=preset.n_record)
+    return metrics_of(prog(params, k_policy), n_envs)
 
 
 # ----------------------------------------------------------------------------- run
@@ -269,14 +315,258 @@ def _sampler_name(preset: PushTPreset, cfg: diffusion.DiffusionConfig | None = N
     return f"{name} {gelu}-gelu" if gelu else name
 
 
-def run(args: argparse.Namespace) -> Path:
-    """Train, evaluate and report; returns the run directory."""
-    t0 = time.time()
-    preset: PushTPreset = PRESETS[args.preset]() if args.steps is None else (
-        dataclasses.replace(PRESETS[args.preset](),
-                            train=dataclasses.replace(PRESETS[args.preset]().train,
-                                                      steps=args.steps)))
-    if args.n_demos is not None:
+def _eval_config(cfg: diffusion.DiffusionConfig, preset: PushTPreset,
+                 sampler: str | None = None, steps: int | None = None
+                 ) -> diffusion.DiffusionConfig:
+    """`cfg` with the evaluation's sampler (default the preset's) and sampling options."""
+    return dataclasses.replace(
+        cfg, sampler=sampler or preset.eval_sampler,
+        num_inference_steps=steps or preset.eval_steps, inference_dtype=preset.eval_dtype,
+        inference_gelu=_eval_gelu(cfg, preset))
+
+
+def sampling_settings(cfg: diffusion.DiffusionConfig) -> dict[str, Any]:
+    """Every field of a diffusion config but its trunk: the sampler and its options (JSON)."""
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "trunk"}
+
+
+def env_settings(env: P.PushT) -> dict[str, Any]:
+    """The MJX env's settings that an evaluation depends on."""
+    return {"max_steps": env.max_steps, "terminate_on_success": env.terminate_on_success,
+            "legacy": env.legacy, "solver_iterations": int(env.mj_model.opt.iterations),
+            "max_contacts": P.MAX_CONTACTS}
+
+
+def budget_label(preset: PushTPreset, n_seeds: int, n_envs: int) -> str:
+    """How a run's budget reads in its tables, e.g. 'gpu preset: 4000 steps, 3 seeds, 1000 +
+    50 rollouts per seed (DDPM-100); reduced budget'."""
+    sampler = f"{preset.eval_sampler.upper()}-{preset.eval_steps}"
+    label = (f"{preset.name} preset: {preset.train.steps} steps, {n_seeds} seeds, {n_envs} + "
+             f"{preset.n_protocol} rollouts per seed ({sampler})")
+    if preset.original_env:
+        label += f", the original env on the {preset.n_protocol} protocol starts"
+    return label + ("" if preset.train.steps >= paper().train.steps else "; reduced budget")
+
+
+def build_spec(
+    preset: PushTPreset, *, methods: Sequence[str], seeds: Sequence[int],
+    dataset: wdata.EpisodeDataset | None, n_envs: int, eval_seed: int,
+    demos: str = "expert", original_processes: int | None = None,
+) -> protocol.TableSpec:
+    """The Push-T table of `preset` as `experiments.protocol` runs it.
+
+    Evaluations: 'eval' (MJX: `n_envs` random starts from `eval_seed` + the protocol's
+    `preset.n_protocol`, in one program, every method and seed from the same starts) and,
+    with `preset.original_env`, 'original' (gym-pusht on the protocol's starts, skipped with
+    a message when gym-pusht is missing). Learning curves every `preset.curve_every` steps
+    on `preset.n_curve_envs` random starts (the same for every method) with the curve
+    sampler. `demos`: 'expert' (our scripted demos) or 'dp' (Diffusion Policy's zarr).
+    """
+    env = P.PushT()
+    n_seeds = len(seeds)
+    key = jax.random.PRNGKey(eval_seed)
+    k_starts, k_policy = jax.random.split(key)
+    k_curve = jax.random.fold_in(key, 1)
+    k_original = jax.random.fold_in(key, 2)
+    starts = eval_starts(n_envs, preset.n_protocol, key=k_starts)
+    programs: dict[str, RolloutProgram] = {}
+    pending: dict[str, protocol.Precompiled] = {}
+
+    def program(m: protocol.MethodRun) -> RolloutProgram:
+        if m.key not in programs:
+            pol = diffusion.make_policy(_eval_config(m.policy.config, preset))
+            programs[m.key] = rollout_program(env, pol, starts, n_seeds=n_seeds,
+                                              n_record=preset.n_record)
+        return programs[m.key]
+
+    def prepare(m: protocol.MethodRun, like: Any) -> None:
+        if preset.precompile:
+            pending[m.key] = program(m).precompile(like, k_policy)
+
+    def run_eval(m: protocol.MethodRun, params: Any) -> dict[str, np.ndarray]:
+        if m.key in pending:
+            pending.pop(m.key).wait()
+        return metrics_of(program(m)(params, k_policy), n_envs)
+
+    def eval_settings(m: protocol.MethodRun) -> dict[str, Any]:
+        return {"env": env_settings(env), "eval_seed": eval_seed, "n_envs": n_envs,
+                "n_protocol": preset.n_protocol, "protocol_seed": PROTOCOL_SEED,
+                "n_record": preset.n_record,
+                "sampling": sampling_settings(_eval_config(m.policy.config, preset))}
+
+    evaluations = [protocol.Evaluation(
+        name="eval", settings=eval_settings, run=run_eval, prepare=prepare,
+        what=(f"evaluating on {n_envs} + {preset.n_protocol} MJX envs x {n_seeds} seeds "
+              f"({_sampler_name(preset)})"))]
+    if preset.original_env:
+        o_starts = original_pusht.protocol_starts(range(PROTOCOL_SEED,
+                                                        PROTOCOL_SEED + preset.n_protocol))
+
+        def run_original(m: protocol.MethodRun, params: Any) -> dict[str, np.ndarray]:
+            pol = diffusion.make_policy(_eval_config(m.policy.config, preset))
+            return original_pusht.evaluate(pol, params, o_starts, key=k_original,
+                                           processes=original_processes)
+
+        def original_settings(m: protocol.MethodRun) -> dict[str, Any]:
+            return {"env": "gym-pusht " + original_pusht.ENV_ID, "versions":
+                    original_pusht.versions(), "max_steps": original_pusht.MAX_STEPS,
+                    "n_protocol": preset.n_protocol, "protocol_seed": PROTOCOL_SEED,
+                    "eval_seed": eval_seed,
+                    "sampling": sampling_settings(_eval_config(m.policy.config, preset))}
+
+        evaluations.append(protocol.Evaluation(
+            name="original", settings=original_settings, run=run_original,
+            unavailable=original_pusht.unavailable,
+            what=(f"evaluating on the original env (gym-pusht), {preset.n_protocol} protocol "
+                  f"starts x {n_seeds} seeds ({_sampler_name(preset)})")))
+
+    curve = None
+    if preset.curve_every is not None:
+        c_starts = jax.vmap(lambda k: P.sample_initial_state(key=k))(
+            jax.random.split(jax.random.fold_in(k_curve, 0), preset.n_curve_envs))
+        k_curve_policy = jax.random.fold_in(k_curve, 1)
+
+        def curve(m: protocol.MethodRun, like: Any) -> protocol.EvaluateFn:
+            pol = diffusion.make_policy(_eval_config(m.policy.config, preset,
+                                                     preset.curve_sampler, preset.curve_steps))
+            prog = rollout_program(env, pol, c_starts, n_seeds=n_seeds)
+            ready = prog.precompile(like, k_curve_policy) if preset.precompile else None
+
+            def point(step: int, params: Any) -> dict[str, np.ndarray]:
+                nonlocal ready
+                if ready is not None:
+                    ready.wait()
+                    ready = None
+                rec = prog(params, k_curve_policy)
+                return {"score": np.asarray(rec.max_reward, np.float64).mean(axis=1),
+                        "success": np.asarray(rec.success, np.float64).mean(axis=1)}
+
+            return point
+
+    runs = tuple(protocol.MethodRun(
+        key=m, name=METHOD_NAMES[m], policy=diffusion.make_policy(preset.policy_config(m)),
+        train=preset.train) for m in methods)
+    n_random = n_envs
+
+    def outcomes(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return C.pusht_outcomes(arrays["max_reward"], arrays["rollout_success"],
+                                n_random=n_random)
+
+    def per_seed(ev: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        if "original" not in ev:
+            return {}
+        return {"original_score": ev["original"]["score"],
+                "original_success": ev["original"]["success_rate"]}
+
+    tag = "" if demos == "expert" else "-dp-demos"
+    what = ("our MJX Push-T, scripted-expert demos" if demos == "expert"
+            else "our MJX Push-T, Diffusion Policy's demos")
+    curve_note = ("" if curve is None else
+                  f" Learning curves: {preset.n_curve_envs} random starts per seed, "
+                  f"{preset.curve_sampler.upper()}-{preset.curve_steps}, every "
+                  f"{preset.curve_every} steps.")
+    notes = (f"{what}; score = mean over rollouts of the episode's best clip(coverage / 0.95, "
+             f"0, 1), success = coverage > 0.95 at some step; original_* = the original env "
+             f"(gym-pusht, pymunk) on the protocol's {preset.n_protocol} starts, the same "
+             f"trained policies and sampler.{curve_note}",)
+    return protocol.TableSpec(
+        experiment="pusht", table_id=f"pusht-{preset.name}{tag}",
+        title=f"Push-T ({what}), preset {preset.name}", preset=preset.name,
+        budget_label=budget_label(preset, n_seeds, n_envs), methods=runs,
+        seeds=tuple(seeds), dataset=dataset, evaluations=tuple(evaluations),
+        outcomes=outcomes, curve=curve, evaluate_every=preset.curve_every, per_seed=per_seed,
+        shared_starts=True,
+        metrics=("score", "success", "protocol_score", "protocol_success", "original_score",
+                 "original_success") if preset.original_env else None,
+        notes=notes, gif=_bundle_gif, report=_report, budget=preset.budget)
+
+
+def _bundle_gif(out: Path) -> Path | None:
+    """The run's GIF for the bundle: DP-Wavelet's first recorded rollout, else DP-T's."""
+    for m in ("dp_wavelet", "dp_t"):
+        if (out / f"rollout_{m}.gif").is_file():
+            return out / f"rollout_{m}.gif"
+    return None
+
+
+def _report(result: protocol.TableResult) -> None:
+    """The run directory's own tables and plots (results.md/csv/json, results_per_seed.json,
+    loss curves, coverage histogram, rollout strips and GIFs)."""
+    spec, out = result.spec, result.out_dir
+    methods = [m for m in spec.methods if m.key in result.evaluations]
+    ev = {m.key: result.evaluations[m.key]["eval"] for m in methods}
+    first = next(iter(ev.values()))
+    n_envs = int(np.asarray(first["max_coverage"]).size // len(spec.seeds))
+    n_protocol = int(np.asarray(first["max_reward"]).shape[1]) - n_envs
+    cols = [f"score ({n_envs} starts)", f"success ({n_envs} starts)"]
+    if n_protocol:
+        cols += [f"score ({n_protocol} protocol starts)",
+                 f"success ({n_protocol} protocol starts)"]
+    orig = {m.key: result.evaluations[m.key]["original"] for m in methods
+            if "original" in result.evaluations[m.key]}
+    if orig:
+        n_o = int(next(iter(orig.values()))["max_reward"].shape[1])
+        cols += [f"score (original env, {n_o} protocol starts)",
+                 f"success (original env, {n_o} protocol starts)"]
+    cols.append("paper Table 3")
+    note = ("Our MJX Push-T and " + ("scripted-expert demos" if "dp-demos" not in spec.table_id
+                                     else "Diffusion Policy's demos")
+            + ", not the original env and human demos unless a column says so; score = mean "
+            "over episodes of max_t clip(coverage/0.95, 0, 1); success = coverage > 0.95 at "
+            "some step; mean ± sample std over seeds. Budget: " + spec.budget_label
+            + ". The paper column is the paper's reported number, a reference only.")
+    if result.skipped:
+        note += " Not evaluated: " + "; ".join(f"{k} ({v})" for k, v in result.skipped.items())
+    table = Table(title=f"Push-T (MJX re-creation), {len(spec.seeds)} seeds, preset "
+                        f"{spec.preset}", columns=cols, note=note)
+    for m in methods:
+        r = ev[m.key]
+        row = {cols[0]: r["score"], cols[1]: r["success"]}
+        if n_protocol:
+            row[cols[2]], row[cols[3]] = r["protocol_score"], r["protocol_success"]
+        if m.key in orig:
+            row[f"score (original env, {n_o} protocol starts)"] = orig[m.key]["score"]
+            row[f"success (original env, {n_o} protocol starts)"] = orig[m.key]["success_rate"]
+        table.add(m.name, row)
+    for m in methods:
+        mean, std = PAPER[m.key]
+        table.add_reference(m.name, {"paper Table 3": Cell(mean=mean, std=std, n=3)})
+    table.save(out, "results")
+    print(table.to_markdown(), flush=True)
+    plots.plot_training_curves({m.name: result.run_dir / m.key / "metrics.jsonl"
+                                for m in methods}, out / "training_curves.png")
+    plots.plot_histogram({m.name: ev[m.key]["max_coverage"] for m in methods},
+                         out / "coverage_histogram.png", xlabel="max coverage per episode")
+    for m in methods:
+        if "states" not in ev[m.key]:
+            continue
+        first_seed = np.asarray(ev[m.key]["states"])[0]  # (n_record, T+1, 5)
+        episodes = list(range(min(first_seed.shape[0], 4)))
+        viz.write_strip(first_seed, P.draw, out / f"rollouts_{m.key}.png", episodes=episodes,
+                        n_frames=8)
+        viz.write_gif(first_seed, P.draw, out / f"rollout_{m.key}.gif", stride=3)
+    keys = ("score", "success", "protocol_score", "protocol_success")
+    per_seed = {m.key: {k: np.asarray(ev[m.key][k]).tolist() for k in keys if k in ev[m.key]}
+                for m in methods}
+    for k, o in orig.items():
+        per_seed[k]["original_score"] = o["score"].tolist()
+        per_seed[k]["original_success"] = o["success_rate"].tolist()
+    ds = spec.dataset
+    rundir.save_json(out / "results_per_seed.json", {
+        "preset": spec.preset, "seeds": list(spec.seeds), "n_envs": n_envs,
+        "budget": spec.budget_label, "per_seed": per_seed,
+        "dataset": None if ds is None else {"episodes": len(ds.episode_ends),
+                                            "steps": int(ds.obs.shape[0])},
+        "run": rundir.run_info(),
+    })
+
+
+def preset_from_args(args: argparse.Namespace) -> PushTPreset:
+    """The preset named by --preset with --steps, --n-demos and the evaluation flags applied."""
+    preset: PushTPreset = PRESETS[args.preset]()
+    if getattr(args, "steps", None) is not None:
+        preset = with_steps(preset, args.steps)
+    if getattr(args, "n_demos", None) is not None:
         preset = dataclasses.replace(preset, n_demos=args.n_demos)
     if args.eval_sampler is not None:
         preset = dataclasses.replace(preset, eval_sampler=args.eval_sampler[0],
@@ -285,13 +575,33 @@ def run(args: argparse.Namespace) -> Path:
         preset = dataclasses.replace(preset, eval_dtype=args.eval_dtype)
     if args.eval_gelu is not None:
         preset = dataclasses.replace(preset, eval_gelu=args.eval_gelu)
+    if getattr(args, "original_env", None) is not None:
+        preset = dataclasses.replace(preset, original_env=args.original_env)
+    return preset
+
+
+def with_steps(preset: PushTPreset, steps: int) -> PushTPreset:
+    """`preset` trained for `steps` steps, its LR schedule (warmup, cosine) over them."""
+    return dataclasses.replace(preset, train=dataclasses.replace(preset.train, steps=steps))
+
+
+def _n_envs(args: argparse.Namespace, preset: PushTPreset) -> int:
+    n = preset.n_eval_envs if args.n_envs is None else args.n_envs
+    if n < 1:
+        raise SystemExit(f"--n-envs must be >= 1, got {n}")
+    return n
+
+
+def run(args: argparse.Namespace) -> Path:
+    """Train, evaluate and report as the table protocol does; returns the run directory."""
+    preset = preset_from_args(args)
     methods = args.methods or [m for m, _ in preset.policies]
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
         raise SystemExit(f"--methods: unknown {unknown}; choose from {list(METHOD_NAMES)}")
     seeds = list(range(cli.check_seeds(args.seeds)))
-    run_dir = rundir.make_run_dir("pusht", preset.name, out=args.out, resume=args.resume)
-    print(f"run directory: {run_dir}", flush=True)
+    n_envs = _n_envs(args, preset)
+    bundle_dir = protocol.check_bundle_dir(args.bundle, preset.name)
     if args.zarr is not None:
         dataset = wdata.load_zarr(args.zarr)
     else:
@@ -302,94 +612,72 @@ def run(args: argparse.Namespace) -> Path:
     if dataset.obs.shape[1] != 20 or dataset.action.shape[1] != 2:
         raise SystemExit(f"Push-T needs obs (N, 20) and action (N, 2); got {dataset.obs.shape}, "
                          f"{dataset.action.shape}")
-
-    env = P.PushT()
-    n_envs = args.n_envs or preset.n_eval_envs
-    results: dict[str, Any] = {}
-    curves = {}
-    for method in methods:
-        cfg = preset.policy_config(method)
-        policy = diffusion.make_policy(cfg)
-        mdir = run_dir / method
-        curves[METHOD_NAMES[method]] = mdir / "metrics.jsonl"
-        meta = dict(n_envs=n_envs, seeds=seeds, steps=preset.train.steps,
-                    sampler=_sampler_name(preset, cfg))
-        res = load_eval(mdir / "eval.npz", **meta) if args.resume else None
-        if res is not None:
-            print(f"{METHOD_NAMES[method]}: evaluated before, reusing {mdir / 'eval.npz'}",
-                  flush=True)
-            results[method] = res
-            continue
-        fr = fit(policy, preset.train, dataset, seeds=seeds, run_dir=mdir, resume=args.resume,
-                 max_seconds=None if args.max_seconds is None
-                 else args.max_seconds - (time.time() - t0))
-        if not fr.finished:
-            rundir.save_status(run_dir, finished=False, method=method, step=fr.step)
-            print(f"{method}: stopped at step {fr.step}/{preset.train.steps} (time budget); "
-                  f"rerun with --resume --out {run_dir} to continue", flush=True)
-            rundir.finish(run_dir, t0=t0)
-            return run_dir
-        params = fr.trainer.eval_params(fr.states)
-        print(f"evaluating {METHOD_NAMES[method]} on {n_envs} + {preset.n_protocol} envs "
-              f"x {len(seeds)} seeds ({_sampler_name(preset, cfg)}) ...", flush=True)
-        t_eval = time.time()
-        res = evaluate_method(env, _eval_policy(cfg, preset), params, preset, n_envs=n_envs,
-                              key=jax.random.PRNGKey(args.eval_seed))
-        res["eval_seconds"] = time.time() - t_eval
-        save_eval(mdir / "eval.npz", res, **meta)
-        results[method] = res
-        print(f"  score {res['score'].mean():.3f}  success {res['success'].mean():.3f}  "
-              f"(protocol: {res['protocol_score'].mean():.3f} / "
-              f"{res['protocol_success'].mean():.3f})  [{res['eval_seconds']:.0f} s]",
-              flush=True)
-
-    table = Table(
-        title=f"Push-T (MJX re-creation), {len(seeds)} seeds, preset {preset.name}",
-        columns=[f"score ({n_envs} starts)", f"success ({n_envs} starts)",
-                 f"score ({preset.n_protocol} protocol starts)",
-                 f"success ({preset.n_protocol} protocol starts)", "paper Table 3"],
-        note=("Our MJX Push-T and scripted-expert demos, not the original env and human demos; "
-              "score = mean over episodes of max_t clip(coverage/0.95, 0, 1); success = coverage "
-              "> 0.95 at some step; mean ± sample std over seeds. The paper column is the "
-              "paper's reported number, a reference only."),
-    )
-    for method in methods:
-        r = results[method]
-        table.add(METHOD_NAMES[method], {
-            f"score ({n_envs} starts)": r["score"],
-            f"success ({n_envs} starts)": r["success"],
-            f"score ({preset.n_protocol} protocol starts)": r["protocol_score"],
-            f"success ({preset.n_protocol} protocol starts)": r["protocol_success"],
-        })
-    for method in methods:
-        mean, std = PAPER[method]
-        table.add_reference(METHOD_NAMES[method],
-                            {"paper Table 3": Cell(mean=mean, std=std, n=3)})
-    table.save(run_dir, "results")
-    print(table.to_markdown())
-
-    plots.plot_training_curves(curves, run_dir / "training_curves.png")
-    plots.plot_histogram({METHOD_NAMES[m]: results[m]["max_coverage"] for m in methods},
-                         run_dir / "coverage_histogram.png", xlabel="max coverage per episode")
-    for method in methods:
-        states = results[method]["states"]  # (seeds, n_record, T+1, 5): first seed's episodes
-        first = jax.tree.map(lambda a: np.asarray(a)[0], states)
-        episodes = list(range(min(preset.n_record, 4)))
-        viz.write_strip(first, P.draw, run_dir / f"rollouts_{method}.png",
-                           episodes=episodes, n_frames=8)
-        viz.write_gif(first, P.draw, run_dir / f"rollout_{method}.gif", stride=3)
-
-    per_seed = {m: {k: np.asarray(v).tolist() for k, v in results[m].items()
-                    if k in ("score", "success", "protocol_score", "protocol_success",
-                             "eval_seconds")} for m in methods}
-    rundir.save_json(run_dir / "results_per_seed.json", {
-        "preset": preset.name, "seeds": seeds, "n_envs": n_envs, "per_seed": per_seed,
-        "dataset": {"episodes": len(dataset.episode_ends), "steps": int(dataset.obs.shape[0])},
-        "run": rundir.run_info(t0),
-    })
-    rundir.save_status(run_dir, finished=True)
+    run_dir = protocol.open_run_dir("pusht", preset.name, out=args.out, resume=args.resume,
+                                    restart=args.restart)
+    print(f"run directory: {run_dir}", flush=True)
+    t0 = time.time()
+    spec = build_spec(preset, methods=methods, seeds=seeds, dataset=dataset, n_envs=n_envs,
+                      eval_seed=args.eval_seed, demos="dp" if args.zarr is not None else "expert")
+    protocol.run_table(spec, run_dir, max_seconds=args.max_seconds, bundle_dir=bundle_dir)
     rundir.finish(run_dir, t0=t0)
     return run_dir
+
+
+def eval_flags(p: argparse.ArgumentParser) -> None:
+    """The evaluation flags of a run and of the eval command: --n-envs, --eval-seed,
+    --eval-sampler, --eval-dtype, --eval-gelu, --original-env."""
+    p.add_argument("--eval-sampler", type=cli.sampler_arg, default=None, dest="eval_sampler",
+                   help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
+                        "paper and gpu: ddpm-100, DP's)")
+    p.add_argument("--eval-dtype", choices=[d for d in diffusion.INFERENCE_DTYPES if d],
+                   default=None, dest="eval_dtype",
+                   help="compute dtype of the policy network while evaluating (default "
+                        "float32; bfloat16 samples faster on a GPU and changes the numerics, "
+                        "docs/algorithms.md); with --resume only the evaluation reruns")
+    p.add_argument("--eval-gelu", choices=list(GELUS), default=None, dest="eval_gelu",
+                   help="GELU form of the DP-T and DP-Wavelet networks while evaluating: "
+                        "tanh, the approximation that samples faster on a GPU "
+                        "(DiffusionConfig.inference_gelu; default: the trained erf form); with "
+                        "--resume only the evaluation reruns")
+    p.add_argument("--original-env", action=argparse.BooleanOptionalAction, default=None,
+                   dest="original_env",
+                   help="also evaluate every trained policy on the original env (gym-pusht, "
+                        "the protocol's starts, CPU worker processes; default: on for the gpu "
+                        "preset); skipped with a message when gym-pusht is not installed")
+
+
+def eval_command(argv: Sequence[str]) -> Path:
+    """`python -m experiments.pusht eval --run DIR ...`: evaluate a run's checkpoints again."""
+    p = protocol.eval_parser(
+        "python -m experiments.pusht", _eval_command_flags,
+        "Evaluate the trained methods of a Push-T table run (their last checkpoints, "
+        "wpjax.train.load) with other evaluation settings, without training; the tables go "
+        "to <run>/evals/<tag>/ (or --out), never over the run's own files.")
+    args = p.parse_args(list(argv))
+    doc = rundir.load_json(args.run / protocol.RUN_FILE) if (
+        args.run / protocol.RUN_FILE).is_file() else None
+    if doc is None:
+        raise SystemExit(f"--run {args.run}: not a table run directory (no {protocol.RUN_FILE})")
+    args.preset = doc["preset"]
+    preset = preset_from_args(args)
+    n_envs = _n_envs(args, preset)
+    keys = protocol.method_dirs(args.run)
+    spec = build_spec(preset, methods=keys or list(METHOD_NAMES), seeds=doc["seeds"],
+                      dataset=None, n_envs=n_envs, eval_seed=args.eval_seed,
+                      demos="dp" if doc["table_id"].endswith("-dp-demos") else "expert")
+    spec = dataclasses.replace(spec, table_id=doc["table_id"])
+    res = protocol.evaluate_run(spec, args.run, out_dir=args.out, bundle_dir=args.bundle)
+    return res.out_dir
+
+
+def _eval_command_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--n-envs", type=int, default=None, dest="n_envs",
+                   help="random starts per seed (default: the run's preset's)")
+    p.add_argument("--eval-seed", type=int, default=0, dest="eval_seed",
+                   help="seed of the evaluation's random starts and sampling noise")
+    eval_flags(p)
+
+
 
 
 def parser() -> argparse.ArgumentParser:
@@ -407,24 +695,17 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--zarr", type=Path, default=None,
                    help="train on Diffusion Policy's pusht_cchi_v7_replay.zarr instead")
-    p.add_argument("--eval-sampler", type=cli.sampler_arg, default=None, dest="eval_sampler",
-                   help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
-                        "paper: ddpm-100, DP's)")
-    p.add_argument("--eval-dtype", choices=[d for d in diffusion.INFERENCE_DTYPES if d],
-                   default=None, dest="eval_dtype",
-                   help="compute dtype of the policy network while evaluating (default "
-                        "float32; bfloat16 samples faster on a GPU and changes the numerics, "
-                        "docs/algorithms.md); with --resume only the evaluation reruns")
-    p.add_argument("--eval-gelu", choices=list(GELUS), default=None, dest="eval_gelu",
-                   help="GELU form of the DP-T and DP-Wavelet networks while evaluating: "
-                        "tanh, the approximation that samples faster on a GPU "
-                        "(DiffusionConfig.inference_gelu; default: the trained erf form); with "
-                        "--resume only the evaluation reruns")
+    eval_flags(p)
+    protocol.add_table_flags(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of `python -m experiments.pusht`."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["eval"]:
+        eval_command(argv[1:])
+        return
     args = parser().parse_args(argv)
     if args.command == "collect":
         preset = PRESETS[args.preset]()

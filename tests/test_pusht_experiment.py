@@ -46,28 +46,18 @@ def test_tiny_run_writes_tables_plots_and_parses(tmp_path):
     assert json.loads((out / "status.json").read_text())["finished"] is True
     assert "| DP-Transformer |" in (out / "results.md").read_text()
 
-    # --resume with only eval.npz left (checkpoints gone, as on another machine): no training,
-    # no evaluation, the same table.
+    # --resume with only the evaluation files left (checkpoints gone, as on another machine):
+    # no training, no evaluation, the same table.
     import shutil
 
     for p in (out / "dp_t").iterdir():
-        if p.name != "eval.npz":
+        if p.name not in ("eval.npz", "eval.json"):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(data),
               "--out", str(out), "--resume"])
     assert not (out / "dp_t" / "metrics.jsonl").exists()  # fit() never ran
     again = json.loads((out / "results_per_seed.json").read_text())["per_seed"]["dp_t"]
     assert again["score"] == per_seed["per_seed"]["dp_t"]["score"]
-    # other settings (here: more steps) do not reuse it
-    assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=5,
-                         sampler="ddim-2") is None
-    assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=4,
-                         sampler="ddim-2") is not None
-    # nor does an evaluation in another dtype (--eval-dtype): its sampler key differs
-    bf16 = dataclasses.replace(exp.tiny(), eval_dtype="bfloat16")
-    assert exp._sampler_name(bf16) == "ddim-2 bfloat16"
-    assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=4,
-                         sampler=exp._sampler_name(bf16)) is None
 
 
 def test_eval_dtype_flag_reaches_the_evaluated_policy():
@@ -77,7 +67,7 @@ def test_eval_dtype_flag_reaches_the_evaluated_policy():
     policy = exp._eval_policy(preset.policy_config("dp_t"), preset)
     assert policy.config.inference_dtype == "bfloat16"
     assert policy.config.num_inference_steps == preset.eval_steps
-    assert exp._sampler_name(exp.tiny()) == "ddim-2"  # float32 keeps the old eval.npz key
+    assert exp._sampler_name(exp.tiny()) == "ddim-2"
 
 
 def test_eval_gelu_flag_reaches_both_diffusion_trunks():
@@ -87,7 +77,7 @@ def test_eval_gelu_flag_reaches_both_diffusion_trunks():
     for name in ("dp_t", "dp_wavelet"):
         cfg = preset.policy_config(name)
         assert exp._eval_policy(cfg, preset).config.inference_gelu == "tanh"
-        assert exp._sampler_name(preset, cfg) == "ddim-2 tanh-gelu"  # its own eval.npz key
+        assert exp._sampler_name(preset, cfg) == "ddim-2 tanh-gelu"
         assert exp._sampler_name(exp.tiny(), cfg) == "ddim-2"
 
 
