@@ -26,9 +26,12 @@ never trained again).
 
 Run directory layout (`<run>`: `--out`, or `runs/<experiment>/<UTC time>-<preset>`):
 
-    <run>/table_run.json        experiment, preset, table id, methods: the mark of a table run
+    <run>/table_run.json        experiment, preset, seeds, steps, table ids, methods: the mark
+                                of a table run (several tables of one experiment share a run
+                                directory, and the methods they have in common, when they agree
+                                on preset, seeds and steps)
     <run>/status.json           finished, or where the last chunk stopped
-    <run>/chunks.jsonl          one row per chunk: wall seconds, what it did
+    <run>/chunks.jsonl          one row per chunk: its table, wall seconds, what it did
     <run>/<method>/             wpjax.train.fit's run directory (config.json, ckpt/, metrics.jsonl,
                                 curves.jsonl, tb/) + the evaluations (<name>.npz, <name>.json)
     <run>/learning_curves.png   the curves, per metric, mean over seeds with a min..max band
@@ -219,7 +222,7 @@ class TableSpec:
     first one is the table's (its arrays feed `outcomes`); outcomes(arrays) -> {metric:
     (n_seeds, n_rollouts)} for `bundle.write_bundle`; per_seed(arrays by evaluation name) ->
     extra per-seed columns {name: (n_seeds,)}; shared_starts: every method and seed saw the
-    same starts (Push-T) or not (kitchen); metrics: the bundle table's columns; notes: lines
+    same starts (Push-T, kitchen) or not; metrics: the bundle table's columns; notes: lines
     under the bundle table; gif(run_dir) -> a rollout GIF the run wrote, or None; report:
     the experiment's own run-directory tables and plots, `report(TableResult)`.
     """
@@ -464,20 +467,26 @@ def open_run_dir(experiment: str, preset: str, *, out: str | os.PathLike | None,
 
 
 def _check_run_file(run_dir: Path, spec: TableSpec) -> None:
-    """Write table_run.json, or check that a resumed run is the same table."""
+    """Write table_run.json, or check that the run directory holds runs of the same
+    experiment, preset, seeds and steps (then `spec`'s table and methods are added to it)."""
     doc = {"format": _FORMAT, "experiment": spec.experiment, "preset": spec.preset,
            "table_id": spec.table_id, "methods": [m.key for m in spec.methods],
-           "seeds": list(spec.seeds), "steps": spec.steps}
+           "seeds": list(spec.seeds), "steps": spec.steps, "table_ids": [spec.table_id]}
     path = run_dir / RUN_FILE
     if path.exists():
         old = json.loads(path.read_text())
-        same = {k: old.get(k) for k in ("experiment", "preset", "table_id", "seeds", "steps")}
+        same = {k: old.get(k) for k in ("experiment", "preset", "seeds", "steps")}
         want = {k: doc[k] for k in same}
         if same != want:
             diff = differences(same, want)
             raise ProtocolError(f"{run_dir} holds another table run ({'; '.join(diff)}): "
                                 "choose a new --out, or --restart to replace it")
+        # several tables of one experiment may share a run directory (and the methods they
+        # have in common: the kitchen's Tables 1/2 and 5/6 share Wavelet-BeT's run) when
+        # they agree on preset, seeds and steps
         doc["methods"] = list(dict.fromkeys(old.get("methods", []) + doc["methods"]))
+        doc["table_ids"] = list(dict.fromkeys(old.get("table_ids", [old.get("table_id")])
+                                              + doc["table_ids"]))
         doc["created"] = old.get("created")
     else:
         doc["created"] = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S")
@@ -490,12 +499,15 @@ def _check_run_file(run_dir: Path, spec: TableSpec) -> None:
 class _Chunk:
     """This chunk's clock and its row of chunks.jsonl."""
 
-    def __init__(self, run_dir: Path, max_seconds: float | None) -> None:
+    def __init__(self, run_dir: Path, max_seconds: float | None,
+                 table_id: str | None = None) -> None:
         self.t0 = time.monotonic()
         self.wall0 = time.time()
         self.max_seconds = max_seconds
+        self.table_id = table_id
         self.path = run_dir / CHUNKS_FILE
-        self.previous = rundir.read_jsonl(self.path)
+        self.previous = [r for r in rundir.read_jsonl(self.path)  # this table's chunks
+                         if r.get("table_id", table_id) == table_id]
         self.events: list[dict] = []
 
     def elapsed(self) -> float:
@@ -513,7 +525,7 @@ class _Chunk:
                             for k, v in fields.items()})
 
     def close(self, stopped: str | None) -> None:
-        row = {"chunk": len(self.previous) + 1,
+        row = {"chunk": len(self.previous) + 1, "table_id": self.table_id,
                "started": _dt.datetime.fromtimestamp(self.wall0, _dt.UTC).strftime(
                    "%Y-%m-%d %H:%M:%S"),
                "seconds": round(self.elapsed(), 1), "max_seconds": self.max_seconds,
@@ -743,7 +755,7 @@ def run_table(
     if spec.dataset is None:
         raise ValueError("run_table needs TableSpec.dataset (the demos the methods train on)")
     _check_run_file(run_dir, spec)
-    chunk = _Chunk(run_dir, max_seconds)
+    chunk = _Chunk(run_dir, max_seconds, spec.table_id)
     if spec.budget is not None:
         keys = [m.key for m in spec.methods if m.key in spec.budget.methods]
         print(f"budget: {spec.budget.arithmetic(spec.steps, spec.n_curve_points, keys)}",
@@ -951,19 +963,23 @@ def eval_tag(settings: Mapping[str, Any]) -> str:
 
 
 def evaluate_run(spec: TableSpec, run_dir: Path, *, out_dir: Path | None = None,
-                 bundle_dir: Path | None = None, command: str | None = None) -> TableResult:
+                 bundle_dir: Path | None = None, command: str | None = None,
+                 methods: Sequence[str] | None = None) -> TableResult:
     """The `eval` command: evaluate every trained method of `run_dir` again with `spec`'s
     evaluations (their settings may differ from the run's), without training.
 
     Each method's params come from `wpjax.train.load(<run>/<method>)` (the last intact
     checkpoint; the run's own training must have finished). Tables, evaluation files and the
     bundle go to `out_dir` (default `<run>/evals/<tag>`, tag from the evaluation settings),
-    never over the run's own files.
+    never over the run's own files. `methods`: only these of the run's trained methods (a
+    run directory that holds several tables evaluates one table at a time).
     """
     from wpjax.train import load
 
     run_dir = Path(run_dir)
     keys = method_dirs(run_dir)
+    if methods is not None:
+        keys = [k for k in keys if k in methods]
     if not keys:
         raise ProtocolError(f"--run {run_dir}: no trained method in it")
     first = spec.methods[0]
