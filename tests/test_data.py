@@ -1,5 +1,7 @@
 import json
 import os
+import sys
+import zipfile
 import zlib
 
 import jax
@@ -118,6 +120,68 @@ def test_not_a_file(tmp_path):
         data.load_npz(p)
 
 
+def _saved(tmp_path):
+    p = tmp_path / "demos.npz"
+    rng = np.random.default_rng(0)
+    ds = data.EpisodeDataset.create(rng.normal(size=(400, 5)), rng.normal(size=(400, 2)),
+                                    [150, 400])
+    data.save_npz(p, ds)
+    return p
+
+
+def _one_line_error(path, match):
+    with pytest.raises(data.DatasetError, match=match) as e:
+        data.load_npz(path)
+    msg = str(e.value)
+    assert "\n" not in msg and str(path) in msg, msg
+    err = e.value  # no chained traceback ("During handling of the above exception ...")
+    assert err.__cause__ is None and (err.__context__ is None or err.__suppress_context__)
+    return msg
+
+
+def test_truncated_npz_names_the_file_and_the_fix(tmp_path):
+    """It used to raise zipfile.BadZipFile without the path."""
+    p = _saved(tmp_path)
+    raw = p.read_bytes()
+    p.write_bytes(raw[: len(raw) // 2])
+    msg = _one_line_error(p, "truncated or damaged")
+    assert "re-create it" in msg
+    # a damaged member behind an intact zip directory: flip bytes inside the compressed obs
+    p.write_bytes(raw)
+    with zipfile.ZipFile(p) as z:
+        info = z.getinfo("obs.npy")
+    cut = bytearray(raw)
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra) + 100
+    cut[start:start + 16] = bytes(b ^ 0xFF for b in cut[start:start + 16])
+    p.write_bytes(bytes(cut))
+    _one_line_error(p, "damaged")
+
+
+def test_random_bytes_are_not_called_pickled_data(tmp_path):
+    p = tmp_path / "random.npz"
+    p.write_bytes(np.random.default_rng(1).bytes(2000))
+    msg = _one_line_error(p, "not a .npz \\(zip\\) file")
+    assert "pickle" not in msg
+    empty = tmp_path / "empty.npz"
+    empty.write_bytes(b"")
+    _one_line_error(empty, "empty")
+    _one_line_error(tmp_path / "absent.npz", "does not exist")
+
+
+def test_missing_key_and_wrong_shape_name_the_file(tmp_path):
+    p = tmp_path / "nokey.npz"
+    np.savez(p, obs=np.zeros((4, 2)), action=np.zeros((4, 1)))
+    msg = _one_line_error(p, r"lacks keys \['episode_ends'\]")
+    assert "save_npz" in msg
+    p = tmp_path / "shape.npz"
+    np.savez(p, obs=np.zeros((4, 2)), action=np.zeros((4, 1, 1)), episode_ends=[4])
+    _one_line_error(p, r"action must have shape \(N, action_dim\), got \(4, 1, 1\)")
+    p = tmp_path / "single.npy"
+    np.save(p, np.zeros(3))
+    _one_line_error(p, "single array")
+    assert issubclass(data.DatasetError, ValueError)
+
+
 def _write_zarr(root, name, arr, chunks, compressor):
     d = os.path.join(root, name)
     os.makedirs(d)
@@ -167,12 +231,28 @@ def test_load_zarr_synthetic(tmp_path):
     np.testing.assert_array_equal(ds.episode_ends, [10, 23])
 
 
-def test_zarr_missing_codec_error(tmp_path):
+def test_zarr_missing_codec_error(tmp_path, monkeypatch):
     root = str(tmp_path / "z")
     _write_zarr(root, "a", np.zeros((3,), np.float32), (3,), None)
     meta_p = os.path.join(root, "a", ".zarray")
     m = json.load(open(meta_p))
-    m["compressor"] = {"id": "zstd"}
+    m["compressor"] = {"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 1}
     json.dump(m, open(meta_p, "w"))
-    with pytest.raises(ValueError, match="numcodecs"):
+    monkeypatch.setitem(sys.modules, "numcodecs", None)  # not installed
+    with pytest.raises(data.DatasetError, match=r'numcodecs: pip install -e "\.\[zarr\]"'):
         data.read_zarr_array(os.path.join(root, "a"))
+
+
+def test_zarr_errors_are_dataset_errors(tmp_path):
+    root = str(tmp_path / "pusht.zarr")
+    os.makedirs(root)
+    with pytest.raises(data.DatasetError, match="missing zarr array data/keypoint"):
+        data.load_zarr(root)
+    _write_zarr(root, "data/keypoint", np.zeros((4, 9, 2), np.float32), (4, 9, 2),
+                {"id": "zlib", "level": 1})
+    chunk = os.path.join(root, "data", "keypoint", "0.0.0")
+    open(chunk, "wb").write(b"garbage")
+    with pytest.raises(data.DatasetError, match="cannot decompress this zlib chunk"):
+        data.read_zarr_array(os.path.join(root, "data", "keypoint"))
+    with pytest.raises(data.DatasetError, match="not a directory"):
+        data.load_zarr(str(tmp_path / "nope.zarr"))

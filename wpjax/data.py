@@ -3,6 +3,11 @@
 In-memory layout (as Diffusion Policy's replay buffer): all episodes concatenated along the
 first axis, `episode_ends` holds the exclusive end index of every episode.
 
+Every problem with a dataset (a file that cannot be read, missing keys, inconsistent arrays)
+raises `DatasetError` (a ValueError) with a one-line message naming the file or array and the
+fix. Reading DP's zarr with its default blosc compressor needs the `zarr` extra
+(`pip install -e ".[zarr]"`: numcodecs).
+
 Window sampling follows DP's `SequenceSampler`: for an episode of length L, every window start
 `s` in `[-pad_before, L - horizon + pad_after]` gives one window; frames outside the episode
 repeat the first / last frame. The index table is precomputed with numpy; sampling draws rows
@@ -16,6 +21,7 @@ import gzip
 import json
 import lzma
 import os
+import zipfile
 import zlib
 from typing import Any
 
@@ -24,7 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from wpjax.errors import DatasetError
+
 __all__ = [
+    "DatasetError",
     "EpisodeDataset",
     "Batch",
     "Normalizer",
@@ -48,27 +57,28 @@ __all__ = [
 def validate_arrays(
     obs: np.ndarray, action: np.ndarray, episode_ends: np.ndarray, state: np.ndarray | None
 ) -> None:
-    """Raise ValueError on inconsistent dataset arrays: obs (N,D), action (N,A), ends (E,)."""
+    """Raise DatasetError on inconsistent dataset arrays: obs (N,D), action (N,A), ends (E,)."""
     if obs.ndim != 2:
-        raise ValueError(f"obs must have shape (N, obs_dim), got {obs.shape}")
+        raise DatasetError(f"obs must have shape (N, obs_dim), got {obs.shape}")
     if action.ndim != 2:
-        raise ValueError(f"action must have shape (N, action_dim), got {action.shape}")
+        raise DatasetError(f"action must have shape (N, action_dim), got {action.shape}")
     n = obs.shape[0]
     if action.shape[0] != n:
-        raise ValueError(f"action has {action.shape[0]} rows but obs has {n} (shape mismatch)")
+        raise DatasetError(f"action has {action.shape[0]} rows but obs has {n} (shape mismatch)")
     if state is not None and (state.ndim != 2 or state.shape[0] != n):
-        raise ValueError(f"state must have shape (N={n}, state_dim), got {state.shape}")
+        raise DatasetError(f"state must have shape (N={n}, state_dim), got {state.shape}")
     if episode_ends.ndim != 1 or episode_ends.shape[0] == 0:
-        raise ValueError(f"episode_ends must have shape (E,) with E >= 1, got {episode_ends.shape}")
+        raise DatasetError(
+            f"episode_ends must have shape (E,) with E >= 1, got {episode_ends.shape}")
     if not np.issubdtype(episode_ends.dtype, np.integer):
-        raise ValueError(f"episode_ends must be integers, got dtype {episode_ends.dtype}")
+        raise DatasetError(f"episode_ends must be integers, got dtype {episode_ends.dtype}")
     if np.any(np.diff(episode_ends) <= 0) or episode_ends[0] <= 0:
-        raise ValueError("episode_ends must be strictly increasing and positive")
+        raise DatasetError("episode_ends must be strictly increasing and positive")
     if int(episode_ends[-1]) != n:
-        raise ValueError(f"episode_ends[-1] = {int(episode_ends[-1])} must equal N = {n}")
+        raise DatasetError(f"episode_ends[-1] = {int(episode_ends[-1])} must equal N = {n}")
     for name, x in (("obs", obs), ("action", action), ("state", state)):
         if x is not None and not np.isfinite(x).all():
-            raise ValueError(f"{name} contains {int((~np.isfinite(x)).sum())} NaN/inf values")
+            raise DatasetError(f"{name} contains {int((~np.isfinite(x)).sum())} NaN/inf values")
 
 
 @struct.dataclass
@@ -96,7 +106,7 @@ class EpisodeDataset:
         ends = np.asarray(episode_ends)
         if np.issubdtype(ends.dtype, np.floating):
             if not np.all(ends == np.round(ends)):
-                raise ValueError("episode_ends must be integers")
+                raise DatasetError("episode_ends must be integers")
             ends = ends.astype(np.int64)
         ends = ends.astype(np.int64) if np.issubdtype(ends.dtype, np.integer) else ends
         state = None if state is None else np.asarray(state, np.float32)
@@ -297,55 +307,96 @@ def save_npz(path: str | os.PathLike, dataset: EpisodeDataset) -> None:
     os.replace(tmp, path)
 
 
-def load_npz(path: str | os.PathLike) -> EpisodeDataset:
-    """Read a dataset .npz written by `save_npz` (ValueError on missing keys or bad arrays)."""
+_REMAKE = "re-create it (wpjax.data.save_npz, or collect the demos again)"
+
+
+def _npz_problem(path: str) -> str:
+    """Why `path` is not a readable .npz, in a few words."""
     try:
-        f = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"cannot read dataset file {os.fspath(path)!r}: {e}") from e
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError as e:
+        return e.strerror or type(e).__name__
+    if not head:
+        return "the file is empty"
+    if head[:2] != b"PK":
+        return "it is not a .npz (zip) file"
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
+        return f"it is truncated or damaged ({' '.join(str(e).split())})"
+    return f"its member {bad} is damaged" if bad else "it cannot be decoded"
+
+
+def load_npz(path: str | os.PathLike) -> EpisodeDataset:
+    """Read a dataset .npz written by `save_npz` (DatasetError naming the file and the fix)."""
+    where = os.fspath(path)
+    if not os.path.exists(where):
+        raise DatasetError(f"dataset file {where!r} does not exist: check the path, or collect "
+                           "the demos first")
+    if os.path.isdir(where):
+        raise DatasetError(f"dataset file {where!r} is a directory (a zarr store? use "
+                           "wpjax.data.load_zarr)")
+    try:
+        f = np.load(where, allow_pickle=False)
+    except Exception:  # numpy raises BadZipFile, a pickle ValueError, OSError, EOFError, ...
+        raise DatasetError(f"cannot read dataset file {where!r}: {_npz_problem(where)}; "
+                           f"{_REMAKE}") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise DatasetError(f"dataset file {where!r} holds a single array (.npy), not a dataset "
+                           f".npz; {_REMAKE}")
     with f:
         missing = [k for k in _REQUIRED if k not in f.files]
         if missing:
-            raise ValueError(
-                f"dataset file {os.fspath(path)!r} lacks keys {missing} (has {sorted(f.files)})"
-            )
-        meta = str(f["meta"]) if "meta" in f.files else "{}"
+            raise DatasetError(f"dataset file {where!r} lacks keys {missing} (has "
+                               f"{sorted(f.files)}): not written by save_npz; {_REMAKE}")
+        arrays = {}
+        for k in (*_REQUIRED, "state", "meta"):
+            if k not in f.files:
+                continue
+            try:
+                arrays[k] = f[k]
+            except Exception:  # a damaged member: BadZipFile (CRC), zlib.error, EOFError, ...
+                raise DatasetError(f"cannot read {k!r} of dataset file {where!r}: "
+                                   f"{_npz_problem(where)}; {_REMAKE}") from None
+        meta = str(arrays["meta"]) if "meta" in arrays else "{}"
         try:
             json.loads(meta)
         except json.JSONDecodeError as e:
-            raise ValueError(f"dataset file {os.fspath(path)!r}: meta is not JSON: {e}") from e
-        state = f["state"] if "state" in f.files else None
-        return EpisodeDataset.create(f["obs"], f["action"], f["episode_ends"], state, meta)
+            raise DatasetError(f"dataset file {where!r}: meta is not JSON ({e}); "
+                               f"{_REMAKE}") from None
+        try:
+            return EpisodeDataset.create(arrays["obs"], arrays["action"],
+                                         arrays["episode_ends"], arrays.get("state"), meta)
+        except (DatasetError, ValueError, TypeError) as e:
+            raise DatasetError(f"dataset file {where!r}: {e}; {_REMAKE}") from None
+
+
+_ZARR_EXTRA = 'pip install -e ".[zarr]" (or pip install numcodecs)'
 
 
 def _decompress(buf: bytes, compressor: dict | None, where: str) -> bytes:
     if compressor is None:
         return buf
     cid = compressor.get("id")
-    if cid == "zlib":
-        return zlib.decompress(buf)
-    if cid == "gzip":
-        return gzip.decompress(buf)
-    if cid == "bz2":
-        return bz2.decompress(buf)
-    if cid == "lzma":
-        return lzma.decompress(buf)
+    plain = {"zlib": zlib.decompress, "gzip": gzip.decompress, "bz2": bz2.decompress,
+             "lzma": lzma.decompress}
     try:
-        import numcodecs  # type: ignore[import-not-found]
-    except ImportError:
-        if cid == "blosc":
-            try:
-                import blosc  # type: ignore[import-not-found]
-            except ImportError:
-                raise ValueError(
-                    f"{where}: compressor 'blosc' needs the package 'numcodecs' "
-                    "(pip install numcodecs) or 'blosc'"
-                ) from None
-            return blosc.decompress(buf)
-        raise ValueError(
-            f"{where}: compressor {cid!r} needs the package 'numcodecs' (pip install numcodecs)"
-        ) from None
-    return bytes(numcodecs.get_codec(compressor).decode(buf))
+        if cid in plain:
+            return plain[cid](buf)
+        try:
+            import numcodecs  # type: ignore[import-not-found]
+        except ImportError:
+            raise DatasetError(f"{where}: zarr compressor {cid!r} needs the package numcodecs: "
+                               f"{_ZARR_EXTRA}") from None
+        return bytes(numcodecs.get_codec(compressor).decode(buf))
+    except DatasetError:
+        raise
+    except Exception as e:  # zlib.error, lzma.LZMAError, OSError, a numcodecs error, ...
+        raise DatasetError(f"{where}: cannot decompress this {cid} chunk "
+                           f"({' '.join(str(e).split())}): the store is damaged; copy it "
+                           "again") from None
 
 
 def read_zarr_array(path: str | os.PathLike) -> np.ndarray:
@@ -356,13 +407,17 @@ def read_zarr_array(path: str | os.PathLike) -> np.ndarray:
         with open(meta_path) as fh:
             meta = json.load(fh)
     except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: not a zarr v2 array (cannot read .zarray: {e})") from e
+        raise DatasetError(f"{path}: not a zarr v2 array (cannot read .zarray: {e})") from None
     if meta.get("zarr_format") != 2:
-        raise ValueError(f"{path}: only zarr_format 2 is supported, got {meta.get('zarr_format')}")
+        raise DatasetError(f"{path}: only zarr_format 2 is supported, got "
+                           f"{meta.get('zarr_format')}")
     if meta.get("filters"):
-        raise ValueError(f"{path}: zarr filters {meta['filters']} are not supported")
-    shape, chunks = tuple(meta["shape"]), tuple(meta["chunks"])
-    dtype = np.dtype(meta["dtype"])
+        raise DatasetError(f"{path}: zarr filters {meta['filters']} are not supported")
+    try:
+        shape, chunks = tuple(meta["shape"]), tuple(meta["chunks"])
+        dtype = np.dtype(meta["dtype"])
+    except (KeyError, TypeError) as e:
+        raise DatasetError(f"{path}: .zarray lacks a valid shape/chunks/dtype ({e})") from None
     order = meta.get("order", "C")
     sep = meta.get("dimension_separator", ".")
     fill = meta.get("fill_value")
@@ -377,7 +432,8 @@ def read_zarr_array(path: str | os.PathLike) -> np.ndarray:
             raw = _decompress(fh.read(), meta.get("compressor"), f"{path}/{name}")
         expect = int(np.prod(chunks)) * dtype.itemsize
         if len(raw) != expect:
-            raise ValueError(f"{path}/{name}: chunk has {len(raw)} bytes, expected {expect}")
+            raise DatasetError(f"{path}/{name}: chunk has {len(raw)} bytes, expected {expect} "
+                               "(the store is damaged; copy it again)")
         block = np.frombuffer(raw, dtype=dtype).reshape(chunks, order=order)
         sl = tuple(slice(i * c, min((i + 1) * c, s)) for i, c, s in zip(cidx, chunks, shape))
         out[sl] = block[tuple(slice(0, s.stop - s.start) for s in sl)]
@@ -388,17 +444,22 @@ def load_zarr(path: str | os.PathLike) -> EpisodeDataset:
     """Load DP's `pusht_cchi_v7_replay.zarr`: obs = [keypoint (N,9*2) flat, agent xy] (N,20)."""
     path = os.fspath(path)
     if not os.path.isdir(path):
-        raise ValueError(f"zarr path {path!r} is not a directory")
-    try:
-        keypoint = read_zarr_array(os.path.join(path, "data", "keypoint"))
-        state = read_zarr_array(os.path.join(path, "data", "state"))
-        action = read_zarr_array(os.path.join(path, "data", "action"))
-        ends = read_zarr_array(os.path.join(path, "meta", "episode_ends"))
-    except FileNotFoundError as e:
-        raise ValueError(f"{path}: missing zarr array ({e})") from e
+        raise DatasetError(f"zarr path {path!r} is not a directory (a zarr store is one)")
+    arrays = {}
+    for name in ("data/keypoint", "data/state", "data/action", "meta/episode_ends"):
+        sub = os.path.join(path, *name.split("/"))
+        if not os.path.isdir(sub):
+            raise DatasetError(f"{path}: missing zarr array {name} (not DP's Push-T replay "
+                               "store?)")
+        arrays[name] = read_zarr_array(sub)
+    keypoint, state = arrays["data/keypoint"], arrays["data/state"]
     n = keypoint.shape[0]
     if state.ndim != 2 or state.shape[1] < 2 or state.shape[0] != n:
-        raise ValueError(f"{path}: data/state must be (N={n}, >=2), got {state.shape}")
+        raise DatasetError(f"{path}: data/state must be (N={n}, >=2), got {state.shape}")
     obs = np.concatenate([keypoint.reshape(n, -1), state[:, :2]], axis=1)
     meta = {"source": "diffusion_policy zarr", "path": os.path.basename(path)}
-    return EpisodeDataset.create(obs, action, ends.astype(np.int64), state, meta)
+    try:
+        return EpisodeDataset.create(obs, arrays["data/action"],
+                                     arrays["meta/episode_ends"].astype(np.int64), state, meta)
+    except DatasetError as e:
+        raise DatasetError(f"{path}: {e}") from None
