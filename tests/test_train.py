@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wpjax import data, train
+from wpjax import checkpoint, data, errors, train
 from wpjax.algos.base import Policy
 
 
@@ -121,7 +121,7 @@ def test_fit_resume_equals_uninterrupted(tmp_path):
     lines = [json.loads(s) for s in open(tmp_path / "b" / "metrics.jsonl")]
     assert [r["step"] for r in lines] == [10, 20, 30, 40]
     assert "val_loss" in lines[1] and len(lines[0]["loss_per_seed"]) == 2
-    assert (tmp_path / "b" / "ckpt" / "best").exists()
+    assert checkpoint.CheckpointStore(tmp_path / "b" / "ckpt").steps() == [20, 40]
 
 
 def test_fit_wall_clock_budget(tmp_path):
@@ -136,13 +136,20 @@ def test_fit_wall_clock_budget(tmp_path):
     tree_close(full.states.params, r.states.params)
 
 
-def test_fit_without_resume_replaces_an_earlier_run(tmp_path):
-    """resume=False into a run directory with checkpoints starts afresh (it used to fail on
-    saving a step that existed) and leaves no stale checkpoint for a later resume."""
+def test_fit_without_resume_refuses_a_run_and_restart_replaces_it(tmp_path):
+    """resume=False into a run directory that holds a run refuses (it used to delete the
+    checkpoints at once); restart=True removes every output of the old run and starts afresh,
+    leaving no stale checkpoint for a later resume."""
     pol, ds = linear_policy(), tiny_dataset()
     train.fit(pol, CFG, ds, seeds=[0], run_dir=tmp_path, progress=False)  # steps 20, 40
+    before = (tmp_path / "config.json").read_bytes()
     cfg = dataclasses.replace(CFG, steps=20)
-    again = train.fit(pol, cfg, ds, seeds=[0], run_dir=tmp_path, progress=False, resume=False)
+    with pytest.raises(errors.RunExists, match="restart=True"):
+        train.fit(pol, cfg, ds, seeds=[0], run_dir=tmp_path, progress=False, resume=False)
+    assert (tmp_path / "config.json").read_bytes() == before
+    assert checkpoint.CheckpointStore(tmp_path / "ckpt").steps() == [20, 40]
+    again = train.fit(pol, cfg, ds, seeds=[0], run_dir=tmp_path, progress=False, resume=False,
+                      restart=True)
     assert again.finished and again.step == 20
     fresh = train.fit(pol, cfg, ds, seeds=[0], run_dir=None, progress=False)
     tree_close(fresh.states.params, again.states.params)
@@ -150,6 +157,7 @@ def test_fit_without_resume_replaces_an_earlier_run(tmp_path):
     assert resumed.step == 20  # the earlier run's step 40 is gone
     tree_close(fresh.states.params, resumed.states.params)
     assert [json.loads(s)["step"] for s in open(tmp_path / "metrics.jsonl")] == [10, 20]
+    assert json.loads((tmp_path / "config.json").read_text())["train"]["steps"] == 20
 
 
 def test_resume_seed_mismatch(tmp_path):

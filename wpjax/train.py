@@ -10,19 +10,23 @@ Each step draws its batch on device from `fold_in(state.key, state.step)`, so th
 step `t` depends only on the state after step `t-1`: chunking, vmapping and restarting from a
 checkpoint give the same params (bitwise for chunking/resume, float tolerance across vmap).
 
-`fit(...)` drives chunks from Python: tqdm bar, `metrics.jsonl`, orbax checkpoints (keep the
-last N and the best by validation loss), exact resume and a wall-clock budget.
+`fit(...)` drives chunks from Python: a run directory owned through a lock, with a fingerprint
+of what determines the result, self-verifying checkpoints (`wpjax.checkpoint`) that commit the
+state with its metrics and curve rows as one unit, exact resume only on a matching
+fingerprint, evaluation curves during training, TensorBoard / wandb logs and a wall-clock
+budget. `load(run_dir)` gives the trained model back (policy rebuilt from its saved config).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
+import importlib
 import math
+import operator
 import os
-import shutil
 import time
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -31,8 +35,22 @@ import numpy as np
 import optax
 from flax import struct
 
+from wpjax import configs
 from wpjax import data as wdata
+from wpjax import logs as wlogs
+from wpjax import runs as wruns
 from wpjax.algos.base import Policy
+from wpjax.checkpoint import CheckpointStore, CheckpointWarning, CorruptCheckpoint
+from wpjax.errors import CheckpointError, FingerprintMismatch, RunDirError
+from wpjax.fingerprint import (
+    Fingerprint,
+    policy_part,
+    require_match,
+    software_info,
+    training_fingerprint,
+)
+from wpjax.runlock import RunLock
+from wpjax.runs import FIT_OUTPUTS
 
 __all__ = [
     "TrainConfig",
@@ -44,6 +62,10 @@ __all__ = [
     "ema_decay",
     "fit",
     "FitResult",
+    "load",
+    "Loaded",
+    "selection_key",
+    "FIT_OUTPUTS",
     "seed_state",
     "epochs_to_steps",
 ]
@@ -360,64 +382,102 @@ def seed_state(states: TrainState, i: int) -> TrainState:
 
 # ----------------------------------------------------------------------------- driver
 
+EvaluateFn = Callable[[int, Any], Mapping[str, Any]]
+"""`evaluate_fn(step, eval_params) -> {name: array (n_seeds,) or (n_seeds, k)}`."""
+
+
+def selection_key(val_dataset: wdata.EpisodeDataset | None) -> str:
+    """Metric that picks the "best" checkpoints: "val_loss" (mean loss of the eval params on
+    `val_batches` fixed batches of the validation episodes) when there is a validation split,
+    else "train_loss_eval" (the same on the training episodes: a training loss)."""
+    return "val_loss" if val_dataset is not None else "train_loss_eval"
+
 
 @dataclasses.dataclass(frozen=True)
 class FitResult:
-    """Outcome of `fit`: final (vmapped) states, whether all steps ran, and the step reached."""
+    """Outcome of `fit`: final (vmapped) states, whether all steps ran, the step reached.
+
+    `best_key`: the metric that selected the "best" checkpoints (`selection_key`); `curves`:
+    every `evaluate_fn` row of the run (restored ones included); `first_chunk_seconds`: the
+    wall time of this call's first chunk (compile + its steps), None when no chunk ran.
+    """
 
     states: TrainState
     trainer: Trainer
     finished: bool
     step: int
     run_dir: str | None
+    fingerprint: Fingerprint | None = None
+    best_key: str = "val_loss"
+    curves: tuple[dict, ...] = ()
+    first_chunk_seconds: float | None = None
 
 
-def _managers(run_dir: str, config: TrainConfig):
-    import orbax.checkpoint as ocp
+@dataclasses.dataclass(frozen=True)
+class Loaded:
+    """A trained model read back by `load`.
 
-    last = ocp.CheckpointManager(
-        os.path.abspath(os.path.join(run_dir, "ckpt", "last")),
-        options=ocp.CheckpointManagerOptions(max_to_keep=config.keep_last, create=True),
-    )
-    best = ocp.CheckpointManager(
-        os.path.abspath(os.path.join(run_dir, "ckpt", "best")),
-        options=ocp.CheckpointManagerOptions(
-            max_to_keep=config.keep_best, create=True,
-            best_fn=lambda m: float(m["val_loss"]), best_mode="min",
-        ),
-    )
-    return last, best
+    `params`: the params the policy evaluates with (the EMA net where the run kept one, with
+    the frozen `aux`), each leaf with a leading seed axis (n_seeds, ...); vmap `policy.act`
+    over it or take a seed with `jax.tree.map(lambda x: x[i], params)`.
+    """
 
-
-def _save(mgr, step: int, states: TrainState, meta: dict, metrics: dict | None = None) -> None:
-    import orbax.checkpoint as ocp
-
-    args = ocp.args.Composite(state=ocp.args.StandardSave(states), meta=ocp.args.JsonSave(meta))
-    mgr.save(step, args=args, metrics=metrics, force=True)
+    policy: Policy
+    train_config: TrainConfig
+    params: Any
+    seeds: tuple[int, ...]
+    step: int
+    fingerprint: Fingerprint
+    run_dir: str
+    finished: bool
+    best_key: str
+    selection_value: float | None
+    states: TrainState
 
 
-def _restore(mgr, step: int, like: TrainState) -> tuple[TrainState, dict]:
-    import orbax.checkpoint as ocp
+def _check_seeds(seeds: Sequence[int]) -> list[int]:
+    try:
+        out = [operator.index(s) for s in seeds]
+    except TypeError:
+        raise ValueError(f"seeds must be a sequence of ints, got {seeds!r}") from None
+    if not out:
+        raise ValueError("seeds must not be empty")
+    if len(set(out)) != len(out):
+        raise ValueError(f"seeds must be distinct, got {out}")
+    return out
 
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-    out = mgr.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
-    return out["state"], dict(out["meta"])
+
+def _metric_row(step: int, metrics: Mapping[str, Any]) -> dict:
+    rec: dict[str, Any] = {"step": step, "time": time.time()}
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64)
+        rec[k] = float(v.mean())
+        if k == "loss":
+            rec["loss_per_seed"] = v.mean(axis=1).tolist()
+    return rec
 
 
-def _trim_metrics(path: str, max_step: int) -> None:
-    if not os.path.exists(path):
-        return
-    keep = []
-    with open(path) as fh:
-        for line in fh:
-            try:
-                if json.loads(line).get("step", 0) <= max_step:
-                    keep.append(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill
-    with open(path, "w") as fh:
-        fh.writelines(keep)
+def _evaluate(evaluate_fn: EvaluateFn, step: int, params: Any, n_seeds: int) -> dict:
+    t0 = time.perf_counter()
+    out = evaluate_fn(step, params)
+    if not isinstance(out, Mapping):
+        raise TypeError(f"evaluate_fn must return a dict of arrays, got {type(out).__name__}")
+    row: dict[str, Any] = {"step": step, "time": time.time()}
+    for k, v in out.items():
+        if not isinstance(k, str) or k in ("step", "time", "eval_seconds"):
+            raise ValueError(f"evaluate_fn returned the key {k!r}: use str keys other than "
+                             "'step', 'time', 'eval_seconds'")
+        a = np.asarray(jax.device_get(v), np.float64)
+        if a.ndim not in (1, 2) or a.shape[0] != n_seeds:
+            raise ValueError(f"evaluate_fn(...)[{k!r}] must have shape (n_seeds={n_seeds},) or "
+                             f"(n_seeds, k) (one row per seed), got {a.shape}")
+        row[k] = a.tolist()
+    row["eval_seconds"] = time.perf_counter() - t0
+    return row
+
+
+def _due(step: int, every: int | None, total: int) -> bool:
+    return every is not None and (step % every == 0 or step >= total)
 
 
 def fit(
@@ -431,106 +491,332 @@ def fit(
     max_seconds: float | None = None,
     safety_seconds: float = 30.0,
     stop_at: int | None = None,
+    *,
+    restart: bool = False,
+    evaluate_every: int | None = None,
+    evaluate_fn: EvaluateFn | None = None,
+    tensorboard: bool = True,
+    wandb: bool | Mapping[str, Any] | None = None,
 ) -> FitResult:
-    """Train `len(seeds)` seeds in one vmapped program; checkpoints/metrics under `run_dir`.
+    """Train `len(seeds)` seeds in one vmapped program; checkpoints and logs under `run_dir`.
 
-    Resumes from the latest checkpoint in `run_dir` when `resume`; otherwise starts afresh,
-    deleting the checkpoints and metrics an earlier run left there. Stops early (checkpointing)
-    when `max_seconds` of wall clock would be exceeded or at step `stop_at`; call again to go on.
-    `progress` shows a tqdm bar (also off when the environment sets WPJAX_NO_TQDM=1, for logs).
+    Run directory (`run_dir`, owned through a lock file `fit.lock` while `fit` runs: a second
+    `fit` on it raises `RunDirLocked` at once):
+
+    - `config.json`: the run's fingerprint (`wpjax.fingerprint.training_fingerprint`: policy
+      and train configs, a hash of the dataset's arrays, the seeds), written when the run
+      starts and never rewritten; software versions and commit under "created_by".
+    - `ckpt/<step>/`: one atomic orbax checkpoint per step (`wpjax.checkpoint`): the states,
+      the SHA-256 of every array, and as its meta the fingerprint, every metrics row and
+      curve row up to that step and the selection value of each checkpoint. The newest
+      `keep_last` steps and the `keep_best` best by `selection_key` (FitResult.best_key) stay.
+    - `metrics.jsonl`, `curves.jsonl`: the rows as they come; on resume both are rewritten
+      from the restored checkpoint's meta, so they hold no row of a lost step and none twice.
+    - `tb/`: TensorBoard events of the same rows (rebuilt on resume; `tensorboard=False`: off);
+      `wandb/`: when wandb logging is asked (`wandb=True` or a dict of `wandb.init` keywords,
+      or the WPJAX_WANDB environment variable; see `wpjax.logs.wandb_settings`).
+
+    A run directory that holds a run is resumed only when `resume` and its fingerprint
+    matches (else `FingerprintMismatch`, naming what differs); a finished one returns its
+    result without training. `resume=False` refuses such a directory (`RunExists`) unless
+    `restart=True`, which first removes every output of the old run (`FIT_OUTPUTS`) and
+    starts afresh. Restore verifies the checksums and falls back to the newest intact step
+    with a `CheckpointWarning` (damaged steps are renamed `<step>.corrupt`). All these errors
+    are `wpjax.errors.UserError`s (ValueErrors) with one-line messages.
+
+    `evaluate_fn(step, eval_params)` (with `evaluate_every`) runs every `evaluate_every`
+    steps and at the last step, on the params the policy evaluates with (EMA where kept,
+    leading seed axis); it returns `{name: array (n_seeds,) or (n_seeds, k)}`, recorded as
+    rows of `curves.jsonl` and in the next checkpoint, so a resumed run's curve equals an
+    uninterrupted one's (for a deterministic `evaluate_fn`). It must not keep references to
+    the params (on accelerators the next chunk donates their buffers).
+
+    Stops early, checkpointing, when `max_seconds` of wall clock (counted from the call, the
+    evaluations included) would be exceeded, or at step `stop_at`; call again to go on.
+    `progress` shows a tqdm bar whose rate and ETA exclude the compile and the evaluations
+    (off when the environment sets WPJAX_NO_TQDM=1, for logs).
     """
     t_start = time.monotonic()
-    if len(seeds) == 0:
-        raise ValueError("seeds must not be empty")
-    train_ds, val_ds = wdata.split_episodes(dataset, config.val_fraction, seed=config.split_seed)
-    trainer = make_train(policy, config, train_ds, val_ds)
-    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    states = trainer.init_states(keys)
-    step, best_val = 0, math.inf
-    last_mgr = best_mgr = None
-    metrics_path = None
-    if run_dir is not None:
-        run_dir = os.fspath(run_dir)
-        os.makedirs(run_dir, exist_ok=True)
-        metrics_path = os.path.join(run_dir, "metrics.jsonl")
-        if not resume:  # a fresh run replaces what an earlier one left, checkpoints included
-            shutil.rmtree(os.path.join(run_dir, "ckpt"), ignore_errors=True)
-            if os.path.exists(metrics_path):
-                os.remove(metrics_path)
-        last_mgr, best_mgr = _managers(run_dir, config)
-        latest = last_mgr.latest_step()
-        if resume and latest is not None:
-            states, meta = _restore(last_mgr, latest, states)
-            if list(meta.get("seeds", [])) != [int(s) for s in seeds]:
-                raise ValueError(f"checkpoint in {run_dir} has seeds {meta.get('seeds')}, "
-                                 f"asked for {list(seeds)}")
-            step = int(meta["step"])
-            best_val = float(meta.get("best_val", math.inf))
-            _trim_metrics(metrics_path, step)
-        with open(os.path.join(run_dir, "config.json"), "w") as fh:
-            json.dump({"train": dataclasses.asdict(config), "policy": policy.name,
-                       "policy_config": repr(policy.config), "seeds": list(seeds)}, fh, indent=1)
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=config.steps, initial=step, desc=policy.name, dynamic_ncols=True,
-                   disable=os.environ.get("WPJAX_NO_TQDM") == "1")  # as experiments.common
-
-    def checkpoint(step: int, states: TrainState) -> float:
-        nonlocal best_val
-        val = float(jnp.mean(trainer.val_losses(states)))
-        best_val = min(best_val, val)
-        meta = {"step": step, "seeds": [int(s) for s in seeds], "best_val": best_val}
-        if last_mgr is not None:
-            _save(last_mgr, step, states, meta)
-            _save(best_mgr, step, states, meta, metrics={"val_loss": val})
-            last_mgr.wait_until_finished()
-            best_mgr.wait_until_finished()
-        return val
-
-    chunk_time = 0.0
-    finished = step >= config.steps
+    seeds = _check_seeds(seeds)
+    if (evaluate_every is None) != (evaluate_fn is None):
+        raise ValueError("evaluate_every and evaluate_fn go together: pass both or neither")
+    if evaluate_every is not None and (operator.index(evaluate_every) < 1):
+        raise ValueError(f"evaluate_every must be >= 1, got {evaluate_every}")
+    if restart and run_dir is None:
+        raise ValueError("restart=True needs a run_dir")
+    if run_dir is None and wandb not in (None, False):
+        raise ValueError("wandb logging needs a run_dir (it is off for run_dir=None)")
+    path = None if run_dir is None else os.path.abspath(os.fspath(run_dir))
+    if path is not None and os.path.exists(path) and not os.path.isdir(path):
+        raise RunDirError(f"run_dir {path} is a file, not a directory: pass a directory")
+    lock = None if path is None else RunLock(path).acquire()  # RunDirLocked at once
+    store = tb = wb = bar = None
     try:
+        train_ds, val_ds = wdata.split_episodes(dataset, config.val_fraction,
+                                                seed=config.split_seed)
+        best_key = selection_key(val_ds)
+        fp = training_fingerprint(policy, config, dataset, seeds)
+        software = software_info() if path is not None else {}
+        if path is not None:  # refuse other settings before any (possibly long) init
+            doc = wruns.prepare(path, fp, resume=resume, restart=restart, software=software)
+        trainer = make_train(policy, config, train_ds, val_ds)
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+        states = trainer.init_states(keys)
+        step = 0
+        rows: list[dict] = []
+        curves: list[dict] = []
+        values: dict[int, float | None] = {}  # selection value of every kept checkpoint step
+        metrics_path = curves_path = None
+        first_chunk_seconds = None
+        if path is not None:
+            store = CheckpointStore(os.path.join(path, wruns.CKPT_DIR))
+            store.clean_partial()
+
+            def same_run(meta: dict) -> None:
+                require_match(meta.get("fingerprint", {}), fp, run_dir=path)
+
+            restored = store.restore_newest(states, set_aside=True, check_meta=same_run)
+            if restored is not None:
+                meta = restored.meta
+                states, step = restored.state, restored.step
+                rows, curves = list(meta["metrics"]), list(meta["curves"])
+                kept = set(store.steps())
+                values = {int(s): v for s, v in meta["selection"].items() if int(s) in kept}
+            metrics_path = os.path.join(path, wlogs.METRICS_FILE)
+            curves_path = os.path.join(path, wlogs.CURVES_FILE)
+            wlogs.write_jsonl(metrics_path, rows)
+            if evaluate_fn is not None or curves:
+                wlogs.write_jsonl(curves_path, curves)
+            if tensorboard:
+                try:
+                    tb = wlogs.TensorBoardLog.rebuilt(os.path.join(path, wlogs.TB_DIR), seeds,
+                                                      rows, curves)
+                except ImportError:
+                    warnings.warn("tensorboardX is not installed: no TensorBoard events "
+                                  f"(every row is in {wlogs.METRICS_FILE})", stacklevel=2)
+            wandb_kw = wlogs.wandb_settings(wandb)
+            if wandb_kw is not None:
+                wb = wlogs.WandbLog(wandb_kw, run_dir=path, run_id=doc["run_id"],
+                                    config={k: doc[k] for k in wruns.PARTS}, seeds=seeds)
+
+        def checkpoint(at: int, value: float | None) -> None:
+            values[at] = value
+            meta = {"format": 1, "fingerprint": dict(fp.parts), "digest": fp.digest,
+                    "seeds": seeds, "finished": at >= config.steps,
+                    "selection_key": best_key,
+                    "selection": {str(s): v for s, v in sorted(values.items())},
+                    "metrics": rows, "curves": curves, "software": software}
+            store.save(at, states, meta)
+            for s in store.retain(config.keep_last, config.keep_best,
+                                  {s: (math.nan if v is None else v)
+                                   for s, v in values.items()}):
+                values.pop(s, None)
+            if tb is not None:
+                tb.flush()
+
+        def selection_value() -> tuple[float | None, list[float]]:
+            per_seed = np.asarray(trainer.val_losses(states), np.float64)
+            mean = float(per_seed.mean())
+            return (None if math.isnan(mean) else mean), per_seed.tolist()
+
         end = config.steps if stop_at is None else min(int(stop_at), config.steps)
+        if progress and step < end:
+            bar = wlogs.TrainProgress(config.steps, step, policy.name)
+        chunk_time = eval_time = 0.0
+        last_saved = step if store is not None and step in values else None
         while step < end:
-            n = min(config.log_every, end - step,
-                    config.ckpt_every - step % config.ckpt_every)
+            n = min(config.log_every, end - step, config.ckpt_every - step % config.ckpt_every)
+            if evaluate_every is not None:
+                n = min(n, evaluate_every - step % evaluate_every)
             if max_seconds is not None:
-                elapsed = time.monotonic() - t_start
-                if elapsed + chunk_time + safety_seconds > max_seconds:
+                evals = evaluate_fn is not None and _due(step + n, evaluate_every, config.steps)
+                need = chunk_time + (eval_time if evals else 0.0) + safety_seconds
+                if time.monotonic() - t_start + need > max_seconds:
                     break
+            if bar is not None:
+                bar.chunk_start()
             t0 = time.perf_counter()
             states, m = trainer.train_chunks(states, n)
             m = jax.device_get(m)
-            chunk_time = max(chunk_time, time.perf_counter() - t0) if chunk_time else (
-                time.perf_counter() - t0)
+            dt = time.perf_counter() - t0
+            chunk_time = max(chunk_time, dt)
+            if first_chunk_seconds is None:
+                first_chunk_seconds = dt
             step += n
-            rec = {"step": step, "time": time.time()}
-            for k, v in m.items():
-                v = np.asarray(v, np.float64)
-                rec[k] = float(v.mean())
-                if k == "loss":
-                    rec["loss_per_seed"] = v.mean(axis=1).tolist()
-            if step % config.ckpt_every == 0 or step >= config.steps:
-                rec["val_loss"] = checkpoint(step, states)
+            rec = _metric_row(step, m)
+            due_ckpt = step % config.ckpt_every == 0 or step >= config.steps
+            value = None
+            if due_ckpt:
+                value, per_seed = selection_value()
+                rec[best_key] = math.nan if value is None else value
+                rec[f"{best_key}_per_seed"] = per_seed
+            crow = None
+            if evaluate_fn is not None and _due(step, evaluate_every, config.steps):
+                crow = _evaluate(evaluate_fn, step, trainer.eval_params(states), len(seeds))
+                eval_time = max(eval_time, crow["eval_seconds"])
+                curves.append(crow)
+            rows.append(rec)
+            if due_ckpt and store is not None:
+                checkpoint(step, value)
+                last_saved = step
             if metrics_path is not None:
-                with open(metrics_path, "a") as fh:
-                    fh.write(json.dumps(rec) + "\n")
+                wlogs.append_jsonl(metrics_path, rec)
+                if crow is not None:
+                    wlogs.append_jsonl(curves_path, crow)
+            for sink in (tb, wb):
+                if sink is not None:
+                    sink.write(rec, "train")
+                    if crow is not None:
+                        sink.write(crow, "eval")
             if bar is not None:
-                bar.update(n)
-                bar.set_postfix(loss=f"{rec['loss']:.4g}")
+                bar.chunk_done(n, dt, rec["loss"])
         finished = step >= config.steps
-        if not finished and last_mgr is not None and last_mgr.latest_step() != step:
-            checkpoint(step, states)
+        if not finished and store is not None and last_saved != step:
+            checkpoint(step, selection_value()[0])
     finally:
-        if bar is not None:
-            bar.close()
-        if last_mgr is not None:
-            last_mgr.wait_until_finished()
-            best_mgr.wait_until_finished()
-            last_mgr.close()
-            best_mgr.close()
-    return FitResult(states=states, trainer=trainer, finished=finished, step=step,
-                     run_dir=None if run_dir is None else os.fspath(run_dir))
+        for closer in (bar, tb, wb):
+            if closer is not None:
+                closer.close()
+        if lock is not None:
+            lock.release()
+    return FitResult(states=states, trainer=trainer, finished=finished, step=step, run_dir=path,
+                     fingerprint=fp, best_key=best_key, curves=tuple(curves),
+                     first_chunk_seconds=first_chunk_seconds)
+
+
+# ----------------------------------------------------------------------------- load
+
+
+def _policy_from_config(config: Any) -> Policy:
+    """The policy a wpjax algorithm config builds (`make_policy` of the config's module)."""
+    module = importlib.import_module(type(config).__module__)
+    make = getattr(module, "make_policy", None)
+    if make is None:
+        raise RunDirError(f"{type(config).__name__} is not an algorithm config (its module has "
+                          "no make_policy): pass policy= to load")
+    return make(config)
+
+
+def _abstract_states(trainer: Trainer, n_seeds: int) -> TrainState:
+    one = jax.eval_shape(trainer.init_state, jax.random.PRNGKey(0))
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_seeds, *x.shape), x.dtype), one)
+
+
+def _shape_dataset(part: Mapping[str, Any], window: int) -> wdata.EpisodeDataset:
+    """A dataset of the recorded widths, for building parameter shapes (values irrelevant)."""
+    length = 4 * int(window) + 64
+    obs_dim, action_dim = int(part["obs_dim"]), int(part["action_dim"])
+    rng = np.random.default_rng(0)
+    return wdata.EpisodeDataset.create(rng.normal(size=(2 * length, obs_dim)),
+                                       rng.normal(size=(2 * length, action_dim)),
+                                       [length, 2 * length])
+
+
+def load(
+    run_dir: str | os.PathLike,
+    *,
+    step: int | str = "last",
+    expect_fingerprint: Fingerprint | str | None = None,
+    policy: Policy | None = None,
+) -> Loaded:
+    """The trained model of a `fit` run directory: policy rebuilt from config.json, verified params.
+
+    `step`: "last" (the newest intact checkpoint; damaged newer ones are skipped with a
+    `CheckpointWarning`), "best" (the best intact one by the run's `selection_key`), or a step
+    number (that checkpoint, or `CheckpointError`). `expect_fingerprint` (a `Fingerprint` or
+    its digest) must equal the run's (else `FingerprintMismatch`). `policy` is needed only for
+    runs whose policy config is not a wpjax config (it must match the run's). Reads only: the
+    run directory is not locked or changed.
+    """
+    path = os.path.abspath(os.fspath(run_dir))
+    if not os.path.isdir(path):
+        raise RunDirError(f"run directory {path} does not exist")
+    doc = wruns.read_config(path)
+    fp = wruns.saved_fingerprint(doc)
+    if isinstance(expect_fingerprint, str):
+        if expect_fingerprint != fp.digest:
+            raise FingerprintMismatch(
+                f"{path} holds a run of fingerprint {fp.short()}, expected "
+                f"{expect_fingerprint[:12]}: load the run that was asked for", run_dir=path)
+    elif expect_fingerprint is not None:
+        require_match(fp, expect_fingerprint, run_dir=path,
+                      fix="load the run that was asked for")
+    train_config = configs.decode(doc["train"], where="train")
+    if policy is None:
+        cfg = doc["policy"]["config"]
+        if cfg is None or (isinstance(cfg, dict) and "__repr__" in cfg):
+            raise RunDirError(f"{path}: the run's policy config is not a wpjax config, so it "
+                              "cannot be rebuilt: pass policy= (the one it was trained with)")
+        policy = _policy_from_config(configs.decode(cfg, where="policy.config"))
+    require_match({"policy": doc["policy"]},
+                  {"policy": policy_part(policy)}, run_dir=path,
+                  fix="pass the policy the run was trained with")
+    seeds = tuple(int(s) for s in doc["seeds"])
+    trainer = make_train(policy, train_config, _shape_dataset(doc["dataset"], policy.window))
+    like = _abstract_states(trainer, len(seeds))
+    store = CheckpointStore(os.path.join(path, wruns.CKPT_DIR))
+    steps = store.steps()
+    if not steps:
+        raise CheckpointError(f"{path} has no checkpoint: train it (wpjax.train.fit) first")
+
+    def same_run(meta: dict) -> None:
+        require_match(meta.get("fingerprint", {}), fp, run_dir=path)
+
+    restored = None
+    if step == "last":
+        restored = store.restore_newest(like, set_aside=False, check_meta=same_run)
+    elif step == "best":
+        restored = _restore_best(store, like, same_run)
+    else:
+        try:
+            at = operator.index(step)
+        except TypeError:
+            raise ValueError(f"step must be 'last', 'best' or an int, got {step!r}") from None
+        if at not in steps:
+            raise CheckpointError(f"{path} has no checkpoint of step {at} (it has {steps})")
+        try:
+            meta = store.read_meta(at)
+            same_run(meta)
+            restored = store.restore(at, like, meta)
+        except CorruptCheckpoint as e:
+            raise CheckpointError(f"checkpoint {store.path(at)} is damaged: {e}") from None
+    if restored is None:
+        raise CheckpointError(f"{path}: no intact checkpoint among steps {steps}: train it "
+                              "again (fit with restart=True)")
+    meta = restored.meta
+    value = meta.get("selection", {}).get(str(restored.step))
+    return Loaded(policy=policy, train_config=train_config,
+                  params=trainer.eval_params(restored.state), seeds=seeds,
+                  step=restored.step, fingerprint=fp, run_dir=path,
+                  finished=restored.step >= train_config.steps,
+                  best_key=str(meta.get("selection_key", "val_loss")),
+                  selection_value=None if value is None else float(value),
+                  states=restored.state)
+
+
+def _restore_best(store: CheckpointStore, like: Any, check: Callable[[dict], None]):
+    """The intact step with the lowest selection value (newest wins ties; damaged skipped)."""
+    newest = None
+    for s in reversed(store.steps()):
+        try:
+            newest = store.read_meta(s)
+            break
+        except CorruptCheckpoint:
+            continue
+    if newest is None:
+        return None
+    ranked = sorted(((v, -int(s)) for s, v in newest["selection"].items() if v is not None))
+    order = [-s for _, s in ranked] + list(reversed(store.steps()))
+    seen = set()
+    for s in order:
+        if s in seen or s not in store.steps():
+            continue
+        seen.add(s)
+        try:
+            meta = store.read_meta(s)
+            check(meta)
+            return store.restore(s, like, meta)
+        except CorruptCheckpoint as e:
+            warnings.warn(f"checkpoint {store.path(s)} is damaged: {e}; using the next best",
+                          CheckpointWarning, stacklevel=3)
+    return None
