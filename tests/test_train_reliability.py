@@ -411,12 +411,12 @@ def test_training_loss_is_named_so_best_uses_it_and_wandb_logs(tmp_path, shared_
 
 
 def test_a_time_budget_stop_leaves_a_usable_curve(tmp_path, shared_trainers, monkeypatch):
-    clock = iter(range(0, 10_000, 10))
-    fake_time = types.SimpleNamespace(monotonic=lambda: float(next(clock)),  # 10 s a look
+    clock = iter(range(0, 100_000, 100))
+    fake_time = types.SimpleNamespace(monotonic=lambda: float(next(clock)),  # 100 s a look
                                       perf_counter=time.perf_counter, time=time.time)
-    with monkeypatch.context() as m:
+    with monkeypatch.context() as m:  # budget: 2 looks and a chunk, not 3
         m.setattr(train, "time", fake_time)
-        res = fit_point(tmp_path, max_seconds=25.0, safety_seconds=0.0)
+        res = fit_point(tmp_path, max_seconds=250.0, safety_seconds=0.0)
     assert not res.finished and res.step == 20
     curves = [json.loads(s) for s in open(tmp_path / "curves.jsonl")]
     assert [c["step"] for c in curves] == [20]
