@@ -4,9 +4,9 @@ MJX factors an `(nv, nv)` matrix several times per physics step: the mass matrix
 Newton solver's Hessian at every iteration, each followed by two triangular solves. Push-T
 has nv = 5, so with thousands of envs vmapped these are batches of 5x5 problems. JAX hands
 each batch to a library: LAPACK (`potrf`, `trsm`) on a CPU, cuSOLVER and cuBLAS on a GPU.
-That is one opaque call per factorisation, which XLA cannot fuse with its neighbours; session
-4's GPU profile of the eval program (BENCHMARKS.md) put these calls at a third of the env
-step's kernel time.
+That is one opaque call per factorisation, which XLA cannot fuse with its neighbours; a GPU
+profile of the eval program put these calls at a third of the env step's kernel time
+(BENCHMARKS.md, "Evaluation against the original env").
 
 `install_unrolled_lowerings()` re-registers the lowering of `lax.linalg.cholesky_p` and
 `lax.linalg.triangular_solve_p`, for real matrices of at most `MAX_UNROLLED` rows, as the
@@ -15,8 +15,8 @@ textbook algorithms written out entry by entry (`cholesky_unrolled`,
 matrices keep JAX's own lowering. The math is the same; the float rounding can differ in the
 last bits. A failed factorisation gives NaN from the first non-positive pivot on (the
 libraries' path turns the whole matrix into NaN). `envs.pusht.PushT` installs it for the GPU
-platforms by default (`GPU_PLATFORMS`; there it made the bare env 1.44x faster, BENCHMARKS.md)
-and for the CPU as well with `unrolled_linalg=True`.
+platforms by default (`GPU_PLATFORMS`; there it made the bare env 1.44x faster, BENCHMARKS.md,
+"Evaluation against the original env") and for the CPU as well with `unrolled_linalg=True`.
 
 The registration is process-wide and lasts until `restore_lowerings()`; it changes only
 programs lowered afterwards (`jax.clear_caches()` drops those compiled before). It uses JAX's
