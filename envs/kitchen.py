@@ -247,6 +247,11 @@ class KitchenEnv(Env):
         self._obj_lo, self._obj_hi = jnp.asarray(lo), jnp.asarray(hi)
 
     @property
+    def obj_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (8,): the object joints' ranges (rad or m), in `OBJ_NAMES` order."""
+        return np.asarray(self._obj_lo), np.asarray(self._obj_hi)
+
+    @property
     def dt(self) -> float:
         """Control period (s)."""
         return self.config.timestep * self.config.n_substeps

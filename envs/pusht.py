@@ -269,6 +269,18 @@ def _keypoints(block_pose: jax.Array) -> jax.Array:
     return block_pose[:2] + jnp.asarray(KEYPOINTS_LOCAL) @ _rot(block_pose[2]).T
 
 
+def wall_penetration(block_pose: jax.Array) -> jax.Array:
+    """How far the block reaches into the walls: the largest distance of a T corner beyond the
+    walls' inner faces (x, y = 7 and 504), pixels, 0 inside; (3,) pose (x, y, angle) -> ().
+
+    Exact: the T is two boxes, so its deepest point beyond a straight wall face is a corner.
+    """
+    block_pose = _check_pose("block_pose", block_pose, 3)
+    corners = _box_corners(block_pose).reshape(-1, 2)
+    beyond = jnp.maximum(WALL_LO - corners, corners - WALL_HI)
+    return jnp.maximum(jnp.max(beyond), 0.0)
+
+
 def observation(state5: jax.Array) -> jax.Array:
     """The env's observation from the original's 5-d state (agent x, y, block x, y, angle):
     (5,) -> (20,) = 9 block keypoints (x, y), then the agent (x, y), pixels."""
