@@ -8,7 +8,9 @@ frictionless). Task ids follow the relay-kitchen order: 0 bottom burner, 1 top b
 Observation (14): ee position (3), ee velocity (3), object joints (8):
 [bottom knob, top knob, light slide, slide cabinet, hinge door, microwave door, kettle dx, dy]
 (goal-masked as in BeT; `include_goal=True` appends the 8 goal values, the analogue of obs[30:60]).
-Action (3): end-effector velocity command in [-1, 1] (scaled by `max_speed` m/s), clipped.
+Action (3): end-effector velocity command in [-1, 1] (scaled by `max_speed` m/s), clipped, then
+limited so that the ee ends every control step inside the workspace (`WORKSPACE_LO/HI`).
+Object joints are held inside their ranges after every physics step (see `KitchenEnv.step`).
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ KETTLE_HALF = 0.06
 WORKSPACE_LO = (-0.65, -0.35, 0.05)
 WORKSPACE_HI = (0.65, 0.35, 0.95)
 EE_HOME = (0.0, -0.22, 0.45)
+EE_MASS = 2.0  # kg, the ee body on its 3 slide joints
+EE_KV = 40.0  # N s/m, gain of the ee's velocity servos
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,10 @@ class KitchenConfig:
         for name in ("timestep", "max_speed"):
             if float(getattr(self, name)) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.timestep >= 2 * EE_MASS / EE_KV:
+            raise ValueError(f"timestep must be < {2 * EE_MASS / EE_KV} s (the ee's velocity "
+                             f"servo, explicit in MuJoCo's Euler integrator, diverges beyond), "
+                             f"got {self.timestep}")
 
 
 def _v(x: Sequence[float]) -> str:
@@ -147,7 +155,7 @@ def make_xml(config: KitchenConfig) -> str:
       <joint name="ee_x" type="slide" axis="1 0 0" damping="0"/>
       <joint name="ee_y" type="slide" axis="0 1 0" damping="0"/>
       <joint name="ee_z" type="slide" axis="0 0 1" damping="0"/>
-      <inertial pos="0 0 0" mass="2" diaginertia="0.01 0.01 0.01"/>
+      <inertial pos="0 0 0" mass="{EE_MASS}" diaginertia="0.01 0.01 0.01"/>
       <geom name="ee" type="sphere" size="{EE_RADIUS}" rgba="0.1 0.6 0.1 1"/>
     </body>{knobs}
     <body name="light" pos="{_v(LIGHT_POS)}">
@@ -199,9 +207,9 @@ def make_xml(config: KitchenConfig) -> str:
         xml += f'    <pair geom1="ee" geom2="{g}" condim="1" solref="0.05 1"/>\n'
     xml += f"""  </contact>
   <actuator>
-    <velocity joint="ee_x" kv="40" ctrlrange="{-config.max_speed} {config.max_speed}"/>
-    <velocity joint="ee_y" kv="40" ctrlrange="{-config.max_speed} {config.max_speed}"/>
-    <velocity joint="ee_z" kv="40" ctrlrange="{-config.max_speed} {config.max_speed}"/>
+    <velocity joint="ee_x" kv="{EE_KV}" ctrlrange="{-config.max_speed} {config.max_speed}"/>
+    <velocity joint="ee_y" kv="{EE_KV}" ctrlrange="{-config.max_speed} {config.max_speed}"/>
+    <velocity joint="ee_z" kv="{EE_KV}" ctrlrange="{-config.max_speed} {config.max_speed}"/>
   </actuator>
 </mujoco>
 """
@@ -234,7 +242,12 @@ def update_task_record(
 
 
 class KitchenEnv(Env):
-    """Unbatched MJX kitchen on the brax Env/State API (vmap it for parallel worlds)."""
+    """Unbatched MJX kitchen on the brax Env/State API (vmap it for parallel worlds).
+
+    Bounds kept exactly (docs/kitchen.md, "Physics bounds"): the ee position at the end of
+    every control step lies in [WORKSPACE_LO, WORKSPACE_HI], and each object joint after every
+    physics step in its range (`obj_range`).
+    """
 
     def __init__(self, config: KitchenConfig | None = None):
         self.config = config or KitchenConfig()
@@ -245,6 +258,12 @@ class KitchenEnv(Env):
         lo = self.mj_model.jnt_range[3:, 0].astype(np.float32)
         hi = self.mj_model.jnt_range[3:, 1].astype(np.float32)
         self._obj_lo, self._obj_hi = jnp.asarray(lo), jnp.asarray(hi)
+        # The servo moves the ee velocity v a fraction `alpha` of the way to the command c per
+        # physics step h (explicit: MuJoCo's Euler integrates only joint damping implicitly), so
+        # n steps at a constant c move the ee by h ((n - lag) c + lag v), with
+        # lag = sum_{k=1..n} (1 - alpha)^k (0.75 at the defaults).
+        alpha = EE_KV * self.config.timestep / EE_MASS
+        self._servo_lag = float(sum((1 - alpha) ** k for k in range(1, self.config.n_substeps + 1)))
 
     @property
     def obj_range(self) -> tuple[np.ndarray, np.ndarray]:
@@ -319,14 +338,10 @@ class KitchenEnv(Env):
             raise ValueError(f"action must have shape (3,) (vmap batches), got {jnp.shape(action)}")
         data = state.pipeline_state
         a = jnp.clip(jnp.nan_to_num(action.astype(jnp.float32)), -1.0, 1.0)
-        pos = data.qpos[:3]
-        vel = a * c.max_speed
-        # keep the ee inside the workspace: never command a velocity that leaves it in one step
-        vel = jnp.clip(vel, (self._lo - pos) / self.dt, (self._hi - pos) / self.dt)
-        data = data.replace(ctrl=vel)
+        data = data.replace(ctrl=self._workspace_command(data, a * c.max_speed))
 
         def body(d, _):
-            return mjx.step(self.sys, d), None
+            return self._hold_in_range(mjx.step(self.sys, d)), None
 
         data, _ = jax.lax.scan(body, data, None, length=c.n_substeps)
         info = dict(state.info)
@@ -347,6 +362,30 @@ class KitchenEnv(Env):
             metrics=metrics,
             info=info,
         )
+
+    def _workspace_command(self, data: mjx.Data, command: jax.Array) -> jax.Array:
+        """(3,) velocity command -> the nearest one after which the ee ends the control step
+        inside the workspace, given the servo's lag (see `__init__`). Clipping the command to
+        (bound - pos) / dt alone ignored the lag: the ee overshot by lag * h * max_speed
+        (18.75 mm at the defaults)."""
+        h, n, lag = self.config.timestep, self.config.n_substeps, self._servo_lag
+        pos, vel = data.qpos[:3], data.qvel[:3]
+        lo = ((self._lo - pos) / h - lag * vel) / (n - lag)
+        hi = ((self._hi - pos) / h - lag * vel) / (n - lag)
+        return jnp.clip(command, lo, hi)
+
+    def _hold_in_range(self, data: mjx.Data) -> mjx.Data:
+        """Object joints beyond their range -> at the range end, with the outward velocity removed.
+
+        MuJoCo's joint limits are soft and act only once a joint has passed its limit, so in a
+        25 ms step a fast push carried joints up to 0.3 past their range; this makes the stop
+        exact and leaves joints inside their range untouched.
+        """
+        q, v = data.qpos[3:], data.qvel[3:]
+        held = jnp.clip(q, self._obj_lo, self._obj_hi)
+        v = jnp.where(q < self._obj_lo, jnp.maximum(v, 0.0), v)
+        v = jnp.where(q > self._obj_hi, jnp.minimum(v, 0.0), v)
+        return data.replace(qpos=data.qpos.at[3:].set(held), qvel=data.qvel.at[3:].set(v))
 
 
 def order_string(order: Iterable[int]) -> str:

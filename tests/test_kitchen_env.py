@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from envs import kitchen as K
+from envs import physics_bounds as PB
 
 SIGN = np.array([-1, -1, -1, 1, 1, -1, 1], np.float32)  # push direction of each task's joint
 DRIVE = [0, 1, 2, 3, 4, 5, 7]
@@ -69,6 +70,8 @@ def test_sizes_and_config():
         K.KitchenConfig(n_substeps=0)
     with pytest.raises(ValueError, match="timestep"):
         K.KitchenConfig(timestep=-1.0)
+    with pytest.raises(ValueError, match="timestep must be < 0.1"):
+        K.KitchenConfig(timestep=0.1)  # the ee servo would diverge
     with pytest.raises(ValueError, match="action"):
         env.step(None, jnp.zeros((2, 3)))
 
@@ -163,14 +166,48 @@ def test_random_actions_batch_no_nan(roll):
     info0, obs, info, rew, done = roll(ee, np.zeros((B, K.N_OBJ), np.float32), actions)
     assert obs.shape == (B, T, 14)
     assert np.isfinite(obs).all()
-    lo, hi = np.asarray(K.WORKSPACE_LO), np.asarray(K.WORKSPACE_HI)
-    assert (obs[..., :3] > lo - 0.05).all() and (obs[..., :3] < hi + 0.05).all()
+    assert float(PB.workspace_excess(obs[..., :3]).max()) < 1e-6
     assert (info["steps"][:, -1] == T).all()
     n_done = info["n_done"][:, -1]
     order = info["task_order"][:, -1]
     for b in range(B):
         assert (order[b, : n_done[b]] >= 0).all() and (order[b, n_done[b] :] == -1).all()
         assert len(set(order[b, : n_done[b]])) == n_done[b]
+
+
+def _handle_starts() -> np.ndarray:
+    """(B, 3) ee starts: 2 beside each handle / lever (at rest), the rest near home."""
+    knob_tops = [np.add(p, (0.0, 0.0, 2 * K.LEVER_HALF[2])) for p in K.KNOB_PIVOTS]
+    handles = [*knob_tops, K.LIGHT_POS, np.add(K.SLIDE_POS, K.SLIDE_HANDLE),
+               np.add(K.HINGE_PIVOT, K.HINGE_HANDLE), np.add(K.MICRO_PIVOT, K.MICRO_HANDLE),
+               K.KETTLE_POS]
+    rng = np.random.default_rng(2)
+    near = np.repeat(np.asarray(handles), 2, 0) + rng.uniform(-0.06, 0.06, (2 * len(handles), 3))
+    home = np.asarray(K.EE_HOME) + rng.uniform(-0.02, 0.02, (B - len(near), 3))
+    return np.concatenate([near, home]).astype(np.float32)
+
+
+def test_extreme_actions_keep_the_ee_in_its_workspace_and_joints_in_range(env, roll):
+    # Full-speed commands, a new corner every step for half the worlds and held for 10 steps
+    # for the other half, from beside every handle: the soft joint limits of MuJoCo let a
+    # fast push carry joints up to 0.3 past their range, and the servo's lag let the ee leave
+    # its workspace by 18.75 mm; both are exact now (docs/kitchen.md, "Physics bounds").
+    key = jax.random.PRNGKey(4)
+    acts = np.concatenate([
+        PB.make_actions("kitchen", "extreme", key=key, n_envs=B // 2, n_steps=T),
+        PB.make_actions("kitchen", "extreme_hold", key=key, n_envs=B - B // 2, n_steps=T),
+    ])
+    info0, obs, info, rew, done = roll(_handle_starts(), np.zeros((B, K.N_OBJ), np.float32), acts)
+    assert np.isfinite(obs).all()
+    ee, q = obs[..., :3], obs[..., 6:]
+    assert float(PB.workspace_excess(ee).max()) < 1e-6
+    lo, hi = env.obj_range
+    assert float(PB.range_excess(q, lo, hi).max()) < 1e-6
+    # the bounds are reached: the ee touches the workspace's faces, most joints their ends
+    gap = np.minimum(ee - np.asarray(K.WORKSPACE_LO), np.asarray(K.WORKSPACE_HI) - ee)
+    assert gap.min() < 1e-3
+    at_end = (np.abs(q - lo) < 1e-6) | (np.abs(q - hi) < 1e-6)
+    assert at_end.any(axis=(0, 1)).sum() >= 5, at_end.any(axis=(0, 1))
 
 
 def test_vmap_scan_reset_step(env):
