@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs import physics_bounds as PB
 from envs import pusht as P
 
 
@@ -294,3 +297,106 @@ def test_max_contacts_keeps_the_solve_while_few_penetrate():
     assert np.abs(v["few"] - v["full"]).max(axis=1)[count > 4].max() > 1.0
     with pytest.raises(ValueError, match="max_contacts"):
         P.PushT(max_contacts=0)
+
+
+# ----------------------------------------------------------------------------- wall bounds
+def test_wall_penetration_is_the_exact_depth_beyond_the_wall_faces():
+    wp = P.wall_penetration
+    assert float(wp(jnp.array([256.0, 100.0, 0.0]))) == 0.0
+    assert float(wp(jnp.array([256.0, 2.0, 0.0]))) == pytest.approx(5.0, abs=1e-4)  # top edge
+    assert float(wp(jnp.array([2.0, 256.0, 0.0]))) == pytest.approx(65.0, abs=1e-4)  # x = -58
+    # a quarter turn puts the stem at x in [pose x - 120, pose x - 30]
+    assert float(wp(jnp.array([100.0, 256.0, np.pi / 2]))) == pytest.approx(27.0, abs=1e-3)
+    # against shapely's bounds of the same T on random poses near the walls
+    rng = np.random.default_rng(1)
+    poses = np.stack([rng.uniform(-20, 530, 200), rng.uniform(-20, 530, 200),
+                      rng.uniform(-7, 7, 200)], 1).astype(np.float32)
+    got = np.asarray(jax.jit(jax.vmap(wp))(poses))
+    want = []
+    for p in poses:
+        x0, y0, x1, y1 = _tee_shapely(p).bounds
+        want.append(max(P.WALL_LO - x0, P.WALL_LO - y0, x1 - P.WALL_HI, y1 - P.WALL_HI, 0.0))
+    assert (np.asarray(want) > 0).mean() > 0.5
+    np.testing.assert_allclose(got, want, atol=2e-3)
+    with pytest.raises(ValueError, match="block_pose"):
+        wp(jnp.zeros(2))
+
+
+def _legacy_state(agent, pose) -> np.ndarray:
+    """The original's 5-d state whose legacy placement puts the T origin at pose (x, y, angle)."""
+    x, y, a = pose
+    r = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    xy = np.array([x, y]) - np.array([0, 45.0]) + r @ np.array([0, 45.0])
+    return np.r_[agent, xy, a]
+
+
+def _quarter_turn(p) -> np.ndarray:
+    """A point turned by a quarter turn about the window centre (+y down)."""
+    return np.array([P.WINDOW - p[1], p[0]])
+
+
+@pytest.fixture(scope="module")
+def squeezes() -> tuple[np.ndarray, np.ndarray]:
+    """B starts and (B, T, 2) actions: the agent drives the stem of the T into a wall (its
+    target on the border behind the block) for 15 steps, then retreats to the far border; the
+    same squeeze turned by quarter turns about the window centre, one per wall."""
+    agent, pose, target = np.array([256.0, 230.0]), np.array([256.0, 60.0, 0.0]), [256.0, 0.0]
+    starts, actions = [], []
+    for _ in range(B):
+        starts.append(_legacy_state(agent, pose))
+        target = np.asarray(target)
+        actions.append(np.r_[np.tile(target, (15, 1)), np.tile(P.WINDOW - target, (T - 15, 1))])
+        agent, target = _quarter_turn(agent), _quarter_turn(target)
+        pose = np.r_[_quarter_turn(pose), pose[2] + np.pi / 2]
+    return np.array(starts, np.float32), np.array(actions, np.float32)
+
+
+def _depth(poses) -> np.ndarray:
+    return np.asarray(jax.jit(jax.vmap(jax.vmap(P.wall_penetration)))(poses))
+
+
+def test_a_squeezed_block_returns_inside_the_walls(roll, squeezes):
+    # The kinematic agent presses the block into the wall, as in the original; once the agent
+    # leaves, the wall contact pushes the block back (the original leaves it stuck, below).
+    _, out = roll(*squeezes)
+    depth = _depth(out["pose"])
+    assert (depth[:, :15].max(axis=1) > 20).all()  # every squeeze presses the block in
+    assert depth.max() < 45, depth.max(axis=1)
+    assert depth[:, -5:].max() < 0.5, depth[:, -5:]
+
+
+@pytest.fixture(scope="module")
+def extreme(roll):
+    """100 random starts under extreme actions (a window corner as the target, drawn anew
+    every step) for 100 steps: (starts, actions, (100, 100) wall penetration)."""
+    starts = PB.pusht_starts(key=jax.random.PRNGKey(1), n_envs=100)
+    actions = np.asarray(PB.make_actions("pusht", "extreme", key=jax.random.PRNGKey(0),
+                                         n_envs=100, n_steps=100))
+    _, out = roll(starts, actions)  # the shape of test_no_nan_random_and_bad_actions
+    return starts, actions, _depth(out["pose"]), np.asarray(out["pose"])
+
+
+def test_extreme_actions_bound_the_wall_penetration(extreme):
+    _, _, depth, pose = extreme
+    stats = PB.pusht_summary(depth)
+    # docs/pusht.md, "Physics bounds": at most 67 px over 256 envs x 300 steps
+    assert stats["max_px"] < 75 and stats["steps_over_2px"] < 0.1, stats
+    assert stats["median_env_max_px"] > 2  # the actions do press blocks into walls
+    cog = np.asarray(jax.vmap(jax.vmap(P.pose_to_cog))(pose))[..., :2]
+    assert cog.min() > P.WALL_LO and cog.max() < P.WALL_HI  # no block is pushed out
+
+
+def test_wall_penetration_against_the_original(extreme, squeezes):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pytest.importorskip("gym_pusht", reason="the original Push-T: pip install gym-pusht")
+    starts, actions, depth, _ = extreme
+    n = 32
+    ours, orig = PB.pusht_summary(depth[:n]), PB.pusht_summary(
+        PB.original_pusht_wall_penetration(starts[:n], actions[:n]))
+    # the original lets blocks into the walls more often, and deeper
+    assert ours["steps_over_2px"] < 0.7 * orig["steps_over_2px"], (ours, orig)
+    assert ours["max_px"] < orig["max_px"], (ours, orig)
+    # the squeeze: the original leaves the block stuck in the wall (30-34 px) in most turns
+    stuck = PB.original_pusht_wall_penetration(*squeezes)[:, -1]
+    assert (stuck > 20).sum() >= 2, stuck
