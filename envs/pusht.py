@@ -16,7 +16,9 @@ Physics per physics step (100 Hz, 10 per control step), in pymunk's order:
      zeroes the block's velocity every step): the resulting block velocity is kept for step 2
      of the next physics step. So the block keeps no momentum: it moves only while pushed.
 Contacts are frictionless (``condim=1``), explicit pairs only: agent-block and block-walls.
-The agent passes through the walls, as in the original.
+The agent passes through the walls, as in the original, so it can press the block into a wall
+(less deep and less often than the original; `wall_penetration`, docs/pusht.md, "Physics
+bounds"); the wall pushes the block back once the agent leaves.
 """
 
 from __future__ import annotations

@@ -215,7 +215,8 @@ def test_no_nan_random_and_bad_actions(roll):
     cov = np.asarray(out["coverage"])
     assert cov.min() >= 0.0 and cov.max() <= 1.0
     # (no wall bound here: a kinematic agent that squeezes the block against a wall pushes it
-    # into the wall, in the original too; see docs/pusht.md)
+    # into the wall, in the original too; the bounds are tested below, docs/pusht.md,
+    # "Physics bounds")
 
 
 def test_nan_action_holds_position_and_done(roll):
@@ -356,8 +357,8 @@ def _depth(poses) -> np.ndarray:
 
 
 def test_a_squeezed_block_returns_inside_the_walls(roll, squeezes):
-    # The kinematic agent presses the block into the wall, as in the original; once the agent
-    # leaves, the wall contact pushes the block back (the original leaves it stuck, below).
+    # The kinematic agent presses the block into the wall, as in the original; the wall contact
+    # keeps pushing it back and it slides off the agent (the original leaves it stuck, below).
     _, out = roll(*squeezes)
     depth = _depth(out["pose"])
     assert (depth[:, :15].max(axis=1) > 20).all()  # every squeeze presses the block in
@@ -379,7 +380,7 @@ def extreme(roll):
 def test_extreme_actions_bound_the_wall_penetration(extreme):
     _, _, depth, pose = extreme
     stats = PB.pusht_summary(depth)
-    # docs/pusht.md, "Physics bounds": at most 67 px over 256 envs x 300 steps
+    # docs/pusht.md, "Physics bounds": at most 59 px over 256 envs x 300 steps
     assert stats["max_px"] < 75 and stats["steps_over_2px"] < 0.1, stats
     assert stats["median_env_max_px"] > 2  # the actions do press blocks into walls
     cog = np.asarray(jax.vmap(jax.vmap(P.pose_to_cog))(pose))[..., :2]
