@@ -79,7 +79,7 @@ PAPER_DEMO_ENTROPY = 2.96
 # labels of the paper's rows
 PAPER_LABEL = {"bet": "BeT", "vqbet": "VQ-BeT", "wavelet_bet": "Ours",
                "wavelet_noncausal": "Conv", "wavelet_haar": "Haar", "wavelet_db2": "DB2"}
-EXPERT_TAG = "v2"  # bump when the demonstrator's distribution changes (cache file names)
+EXPERT_TAG = "v3"  # bump when the demonstrator's distribution changes (cache file names)
 
 
 # ----------------------------------------------------------------------------- presets
