@@ -16,7 +16,9 @@ Physics per physics step (100 Hz, 10 per control step), in pymunk's order:
      zeroes the block's velocity every step): the resulting block velocity is kept for step 2
      of the next physics step. So the block keeps no momentum: it moves only while pushed.
 Contacts are frictionless (``condim=1``), explicit pairs only: agent-block and block-walls.
-The agent passes through the walls, as in the original.
+The agent passes through the walls, as in the original, so it can press the block into a wall
+(less deep and less often than the original; `wall_penetration`, docs/pusht.md, "Physics
+bounds"); the wall pushes the block back once the agent leaves.
 """
 
 from __future__ import annotations
@@ -267,6 +269,18 @@ def keypoints(block_pose: jax.Array) -> jax.Array:
 
 def _keypoints(block_pose: jax.Array) -> jax.Array:
     return block_pose[:2] + jnp.asarray(KEYPOINTS_LOCAL) @ _rot(block_pose[2]).T
+
+
+def wall_penetration(block_pose: jax.Array) -> jax.Array:
+    """How far the block reaches into the walls: the largest distance of a T corner beyond the
+    walls' inner faces (x, y = 7 and 504), pixels, 0 inside; (3,) pose (x, y, angle) -> ().
+
+    Exact: the T is two boxes, so its deepest point beyond a straight wall face is a corner.
+    """
+    block_pose = _check_pose("block_pose", block_pose, 3)
+    corners = _box_corners(block_pose).reshape(-1, 2)
+    beyond = jnp.maximum(WALL_LO - corners, corners - WALL_HI)
+    return jnp.maximum(jnp.max(beyond), 0.0)
 
 
 def observation(state5: jax.Array) -> jax.Array:
