@@ -643,7 +643,7 @@ def _fit_supports_curves() -> bool:
 
 
 def _train(spec: TableSpec, method: MethodRun, mdir: Path, *, max_seconds: float | None,
-           progress: bool) -> tuple[Any, list[dict]]:
+           progress: bool, stop_at: int | None = None) -> tuple[Any, list[dict]]:
     """fit the method (resuming its checkpoints) -> (FitResult, curve rows)."""
     curve_fn: EvaluateFn | None = None
     like = None
@@ -668,7 +668,7 @@ def _train(spec: TableSpec, method: MethodRun, mdir: Path, *, max_seconds: float
     if spec.curve is not None and _fit_supports_curves():
         kw = {"evaluate_every": spec.evaluate_every, "evaluate_fn": curve}
     fr = fit(method.policy, method.train, spec.dataset, seeds=list(spec.seeds), run_dir=mdir,
-             resume=True, progress=progress, max_seconds=max_seconds, **kw)
+             resume=True, progress=progress, max_seconds=max_seconds, stop_at=stop_at, **kw)
     rows = list(getattr(fr, "curves", ()))
     if spec.curve is not None and not kw and fr.finished:
         # a fit without evaluation curves: the last point only, recorded here
@@ -732,12 +732,15 @@ def run_table(
     bundle_dir: Path | None = None,
     command: str | None = None,
     progress: bool = True,
+    stop_at: int | None = None,
 ) -> TableResult:
     """Run (or continue) `spec` in `run_dir` (from `open_run_dir`); see the module docstring.
 
     max_seconds: this chunk's wall-clock budget; bundle_dir: where the bundle goes (default
-    `<run_dir>/bundle`); command: the command line recorded in the bundle (default sys.argv).
-    Returns a TableResult; `finished` False when the chunk stopped (continue with --resume).
+    `<run_dir>/bundle`); command: the command line recorded in the bundle (default sys.argv);
+    stop_at: end the chunk once a method's training reaches this step (as a time-budget
+    stop there would). Returns a TableResult; `finished` False when the chunk stopped
+    (continue with the same call on the same run_dir).
     """
     run_dir = Path(run_dir)
     if spec.dataset is None:
@@ -757,7 +760,7 @@ def run_table(
     done: list[str] = []
     try:
         for method in spec.methods:
-            stopped = _run_method(spec, method, run_dir, chunk, result, done, progress)
+            stopped = _run_method(spec, method, run_dir, chunk, result, done, progress, stop_at)
             if stopped is not None:
                 break
             done.append(method.key)
@@ -777,7 +780,8 @@ def run_table(
 
 
 def _run_method(spec: TableSpec, method: MethodRun, run_dir: Path, chunk: _Chunk,
-                result: TableResult, done: Sequence[str], progress: bool) -> str | None:
+                result: TableResult, done: Sequence[str], progress: bool,
+                stop_at: int | None = None) -> str | None:
     """One method: reuse, or train and evaluate; returns why the chunk stopped, or None."""
     mdir = run_dir / method.key
     training = training_digest(method.policy, method.train, spec.dataset, spec.seeds)
@@ -804,7 +808,8 @@ def _run_method(spec: TableSpec, method: MethodRun, run_dir: Path, chunk: _Chunk
         proj.start(mdir / "metrics.jsonl")
     t0 = time.perf_counter()
     try:
-        fr, rows = _train(spec, method, mdir, max_seconds=chunk.left(), progress=progress)
+        fr, rows = _train(spec, method, mdir, max_seconds=chunk.left(), progress=progress,
+                          stop_at=stop_at)
     except Exception as e:
         _raise_user(e, mdir)
         raise
@@ -813,7 +818,8 @@ def _run_method(spec: TableSpec, method: MethodRun, run_dir: Path, chunk: _Chunk
     chunk.event(method=method.key, what="train", step=fr.step, seconds=time.perf_counter() - t0)
     result.curves[method.key] = rows
     if not fr.finished:
-        return f"{method.key} at step {fr.step} of {method.train.steps} (time budget)"
+        why = "time budget" if stop_at is None or fr.step < stop_at else f"stop at {stop_at}"
+        return f"{method.key} at step {fr.step} of {method.train.steps} ({why})"
     params = fr.trainer.eval_params(fr.states)
     for e in evals:
         if e.name in saved:
@@ -893,13 +899,18 @@ def finish_table(result: TableResult, *, bundle_dir: Path | None = None,
         per_seed = {k: dict(spec.per_seed(ev)) for k, ev in result.evaluations.items()}
         per_seed = {k: v for k, v in per_seed.items() if v}
     methods = [m.key for m in spec.methods if m.key in result.evaluations]
+    claims = [c for c in C.claims_for(spec.experiment, methods)
+              if all(c.metric in outcomes[m] for m in (c.method_a, c.method_b))]
+    left_out = [c.claim_id for c in C.claims_for(spec.experiment, methods) if c not in claims]
     notes = list(spec.notes) + [f"{name}: not evaluated ({why})"
                                 for name, why in result.skipped.items()]
+    if left_out:
+        notes.append(f"not decided, their metrics were not measured: {', '.join(left_out)}")
     gif = spec.gif(out) if spec.gif is not None else None
     info = rundir.run_info()
     result.bundle = B.write_bundle(
         _bundle_target(spec, out, bundle_dir), table_id=spec.table_id, title=spec.title,
-        experiment=spec.experiment, claims=C.claims_for(spec.experiment, methods),
+        experiment=spec.experiment, claims=claims,
         outcomes=outcomes, method_names={m.key: m.name for m in spec.methods},
         key=jax.random.PRNGKey(spec.bootstrap_seed), shared_starts=spec.shared_starts,
         command=command or _command_line(), commit=info["commit"], device=info["devices"],

@@ -131,6 +131,140 @@ def paper(steps: int = 100_000) -> PushTPreset:
     )
 
 
+GPU_STEPS = 9_000
+"""Training steps of every method of the gpu table: the one number to change when the
+measured times change (docs/pusht.md, "The gpu table and its budget")."""
+
+GPU_BUDGET = protocol.Budget(
+    device="one H100", limit_seconds=25 * 60, setup_seconds=60.0, chunk_seconds=530.0,
+    chunk_overhead_seconds=30.0,
+    methods={
+        "dp_t": protocol.MethodBudget(
+            step_seconds=0.016, compile_seconds=45.0, curve_compile_seconds=10.0,
+            curve_point_seconds=10.0, eval_seconds={"eval": 42.0, "original": 60.0}),
+        "dp_wavelet": protocol.MethodBudget(
+            step_seconds=0.04875, compile_seconds=210.0, curve_compile_seconds=25.0,
+            curve_point_seconds=25.0, eval_seconds={"eval": 130.0, "original": 90.0}),
+    },
+)
+"""The gpu table's estimates (seconds on one H100; how each was had: `gpu`'s docstring)."""
+
+
+def gpu(steps: int = GPU_STEPS) -> PushTPreset:
+    """The Push-T table on one H100 in <= 25 minutes, compile and evaluation included.
+
+    The paper's DP-T and DP-Wavelet (`diffusion.pusht()`, `pusht_wavelet()`), Diffusion
+    Policy's Push-T optimiser (`TrainConfig.dp_pusht`: AdamW 1e-4, betas (0.9, 0.95), wd 0.1
+    on weights, batch 256, EMA) for `steps` steps each, its cosine schedule over those steps
+    after min(1000, steps / 10) warmup steps; 200 expert demos, 3 vmapped seeds; evaluation
+    with DDPM-100 on 1000 random + the protocol's 50 starts per seed (MJX) and on the 50
+    protocol starts in the original env (gym-pusht; skipped when it is not installed);
+    learning curves every steps / 4 steps on 256 random starts per seed with DDIM-10; the
+    evaluation and curve programs compile in the background while the method trains.
+
+    Budget (`GPU_BUDGET`), seconds on one H100; "measured" figures are from the sources
+    named, the others are extrapolated from them as stated:
+
+    - DP-T: 16 ms per step of 3 seeds (measured ~14 ms on an H200; BENCHMARKS.md, "Train
+      step against the official code", has one-seed steps of 6.4 ms on an H100 and 9.0 ms
+      on an H200, so no H100 slowdown is expected); compile 45 s (38 s measured, one seed,
+      H200: "Wavelet trunks against their baselines"); the final DDPM-100 evaluation of 1050
+      starts x 3 seeds took 112 s on an H200 and its DDIM-10 form 75 s, so about 70 s of it
+      is compiling (hidden behind training here) and 42 s running; curve points 10 s
+      (256 starts, DDIM-10, extrapolated); the original env 60 s (150 episodes, DDPM-100,
+      16 processes: BENCHMARKS.md, "Evaluation against the original env", 7.4 episodes/s at
+      batch 16, and a batch of 150 per policy call).
+    - DP-Wavelet: 48.75 ms per step of 3 seeds (measured, H100, conv form); compile 210 s
+      (207-211 s measured on an H100 host, "Wavelet trunks against their baselines"); the
+      final evaluation 130 s (DP-T's 42 s with DP-Wavelet's policy cost per env step, 3x
+      DP-T's: "Evaluation against the original env"); curve points 25 s; the original env
+      90 s.
+    - setup 60 s (imports, 200 demos collected on the GPU), 30 s per chunk (start-up,
+      checkpoint restore), chunks of 530 s.
+
+    Total at 9000 steps and 4 curve points per method: DP-T 45 + 144 + 40 + 102 = 331 s,
+    DP-Wavelet 210 + 438.75 + 100 + 220 = 968.75 s, setup 60 s, 3 chunk start-ups 90 s:
+    1449.75 s = 24.2 min of the 25; the curves take 140 s, 9.7%. Each run prints the
+    budget's sum and, after its first logged chunks, the projection from the measured step
+    time (a warning when it is over): `GPU_STEPS` is the one number to change.
+    """
+    base = TrainConfig.dp_pusht(steps=steps)
+    every = max(1, steps // 4)
+    train = dataclasses.replace(base, warmup=min(base.warmup, steps // 10), log_every=250,
+                                ckpt_every=every)
+    return PushTPreset(
+        name="gpu",
+        n_demos=200,
+        policies=(("dp_t", diffusion.pusht()), ("dp_wavelet", diffusion.pusht_wavelet())),
+        train=train,
+        n_eval_envs=1000,
+        n_protocol=50,
+        eval_sampler="ddpm",
+        eval_steps=100,
+        precompile=True,
+        expert_batch=256,
+        n_record=4,
+        curve_every=every,
+        n_curve_envs=256,
+        curve_sampler="ddim",
+        curve_steps=10,
+        original_env=True,
+        budget=GPU_BUDGET,
+    )
+
+
+CPU_STEPS = 8_000
+"""Training steps of every method of the cpu table (docs/pusht.md, "The cpu table")."""
+
+CPU_BUDGET = protocol.Budget(
+    device="a 2-core CPU", limit_seconds=90 * 60, setup_seconds=250.0, chunk_seconds=90 * 60,
+    chunk_overhead_seconds=0.0,
+    methods={
+        "dp_t": protocol.MethodBudget(
+            step_seconds=0.00182, compile_seconds=8.0, curve_compile_seconds=54.0,
+            curve_point_seconds=14.0, eval_seconds={"eval": 684.0, "original": 60.0}),
+        "dp_wavelet": protocol.MethodBudget(
+            step_seconds=0.0126, compile_seconds=30.0, curve_compile_seconds=54.0,
+            curve_point_seconds=14.0, eval_seconds={"eval": 684.0, "original": 60.0}),
+    },
+)
+"""The cpu table's estimates (seconds on the 2-core CPU; how each was had: `cpu`'s docstring)."""
+
+
+def cpu(steps: int = CPU_STEPS) -> PushTPreset:
+    """The Push-T table on a 2-core CPU in <= 90 minutes: the quick preset's trunks and
+    optimiser (`quick()`, whatever its values), trained for `steps` steps each (warmup
+    min(quick's, steps / 10), cosine over the steps), at least 100 expert demos, 3 seeds;
+    evaluation with DDIM-10 (DDPM-100 would take 10x the policy's share of a rollout) on 500
+    random + the protocol's 50 starts per seed, and the 50 protocol starts on the original
+    env (gym-pusht, when installed); learning curves every steps / 4 steps on 12 random
+    starts per seed. Labelled "cpu preset: ...; reduced budget" in every table.
+
+    Budget (`CPU_BUDGET`), seconds on the 2-core CPU: training steps of the quick trunks, 3
+    seeds, 1.82 ms (DP-T, compile 8 s) and 12.6 ms (DP-Wavelet, compile 30 s): measured,
+    BENCHMARKS.md, "Wavelet trunks against their baselines"; on the CPU a rollout costs
+    about 0.39 s per env and seed (MJX stepping dominates: extrapolated from the README's
+    quick run, 611 s for both methods with 114 x 3 rollouts each and 24 demos collected), so
+    the evaluation of 550 x 3 rollouts takes 644 s + 40 s compile, a curve point of 12 x 3
+    takes 14 s (54 s with its compile), the original env 60 s (150 episodes in 2 processes);
+    setup 250 s (collecting 100 demos). At 8000 steps and 4 curve points: DP-T 8 + 14.56 +
+    96 + 744 = 862.56 s, DP-Wavelet 30 + 100.8 + 96 + 744 = 970.8 s, with the setup
+    2083.36 s = 34.7 min, the curves 9.2% of it: the margin covers bigger quick trunks (the
+    per-step share is small) and the 2-core machine's day-to-day speed (the README's run
+    took 5 to 21 min).
+    """
+    q = quick()
+    warmup = min(q.train.warmup, steps // 10)
+    every = max(1, steps // 4)
+    train = dataclasses.replace(q.train, steps=steps, warmup=warmup, log_every=min(500, every),
+                                ckpt_every=every)
+    return dataclasses.replace(
+        q, name="cpu", n_demos=max(q.n_demos, 100), train=train, n_eval_envs=500,
+        n_protocol=50, eval_sampler="ddim", eval_steps=10, n_record=2, curve_every=every,
+        n_curve_envs=12, curve_sampler="ddim", curve_steps=10, original_env=True,
+        budget=CPU_BUDGET)
+
+
 def tiny() -> PushTPreset:
     """Seconds-scale smoke test used by the test suite: 4 steps, 4 + 2 envs, DDIM-2, curve
     points at steps 2 and 4 on 3 envs."""
@@ -160,7 +294,7 @@ def tiny() -> PushTPreset:
     )
 
 
-PRESETS = {"quick": quick, "paper": paper, "tiny": tiny}
+PRESETS = {"quick": quick, "paper": paper, "tiny": tiny, "gpu": gpu, "cpu": cpu}
 
 
 # ----------------------------------------------------------------------------- data
@@ -196,7 +330,8 @@ def load_or_collect(
 
 def protocol_starts(n: int) -> jax.Array:
     """The original protocol's starts: (n, 5) states DP's PushTEnv draws for seeds 100000+i."""
-    return jnp.asarray(np.stack([P.original_seed_state(PROTOCOL_SEED + i) for i in range(n)]))
+    states = [P.original_seed_state(PROTOCOL_SEED + i) for i in range(n)]
+    return jnp.asarray(np.stack(states) if states else np.zeros((0, 5), np.float32))
 
 
 @functools.cache

@@ -5,6 +5,7 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 
 from experiments import pusht as exp
 from wpjax import data as wdata
@@ -87,3 +88,60 @@ def test_protocol_starts_are_the_original_seeds():
 
     for i in range(3):
         np.testing.assert_allclose(starts[i], pusht.original_seed_state(100_000 + i))
+
+
+def _curve_points(preset):
+    return preset.train.steps // preset.curve_every + (preset.train.steps % preset.curve_every != 0)
+
+
+def test_gpu_preset_trains_the_papers_methods_for_equal_steps_with_a_scaled_schedule():
+    from wpjax.algos import diffusion
+    from wpjax.train import TrainConfig, make_optimizer
+
+    g = exp.gpu()
+    assert g.policy_config("dp_t") == diffusion.pusht()
+    assert g.policy_config("dp_wavelet") == diffusion.pusht_wavelet()
+    paper = TrainConfig.dp_pusht(steps=exp.GPU_STEPS)
+    optimiser = ("batch_size", "lr", "optimizer", "betas", "eps", "weight_decay", "cosine",
+                 "grad_clip", "ema", "ema_power", "ema_max", "val_fraction")
+    assert all(getattr(g.train, k) == getattr(paper, k) for k in optimiser)
+    assert g.train.steps == exp.GPU_STEPS and g.train.warmup == 900  # 1000, at most steps/10
+    _, schedule = make_optimizer(g.train)
+    assert float(schedule(g.train.warmup)) == pytest.approx(g.train.lr)
+    assert float(schedule(g.train.steps)) == pytest.approx(0.0, abs=1e-9)  # cosine ends there
+    assert (g.eval_sampler, g.eval_steps, g.n_eval_envs, g.n_protocol) == ("ddpm", 100, 1000, 50)
+    assert g.original_env and g.precompile and g.n_demos == 200
+    short = exp.gpu(2000)  # one number changes the length, the schedule follows
+    assert short.train.steps == 2000 and short.train.warmup == 200
+    assert short.curve_every == 500
+    spec = exp.build_spec(g, methods=["dp_t", "dp_wavelet"], seeds=[0, 1, 2], dataset=None,
+                          n_envs=g.n_eval_envs, eval_seed=0)
+    assert {m.train.steps for m in spec.methods} == {exp.GPU_STEPS}
+    assert [e.name for e in spec.evaluations] == ["eval", "original"]
+    assert spec.budget_label.startswith("gpu preset: 9000 steps, 3 seeds, 1000 + 50 rollouts")
+
+
+def test_table_presets_fit_their_budgets_as_their_docstrings_say():
+    for preset, minutes in ((exp.gpu(), 25), (exp.cpu(), 90)):
+        keys = [m for m, _ in preset.policies]
+        k = _curve_points(preset)
+        total = preset.budget.total_seconds(preset.train.steps, k, keys)
+        assert total <= minutes * 60, preset.name
+        assert preset.budget.curve_share(preset.train.steps, k, keys) <= 0.10, preset.name
+        doc = " ".join((exp.gpu if preset.name == "gpu" else exp.cpu).__doc__.split())
+        assert f"{total:g} s = {total / 60:.1f} min" in doc, preset.name
+        for m in keys:
+            assert f"{preset.budget.methods[m].seconds(preset.train.steps, k):g} s" in doc
+    c = exp.cpu()
+    assert c.policies == exp.quick().policies  # the quick preset's trunks
+    assert {c.train.steps} == {exp.CPU_STEPS} and c.n_eval_envs >= 500
+    assert exp.budget_label(c, 3, c.n_eval_envs).endswith("; reduced budget")
+
+
+def test_bundle_of_quick_runs_never_goes_into_the_repository_results():
+    from experiments import protocol
+
+    args = exp.parser().parse_args(["--preset", "quick", "--bundle", str(protocol.REPO_RESULTS)])
+    with pytest.raises(protocol.ProtocolError, match="only the table presets"):
+        protocol.check_bundle_dir(args.bundle, args.preset)
+    assert protocol.check_bundle_dir(None, "gpu") == protocol.REPO_RESULTS
