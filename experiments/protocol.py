@@ -52,7 +52,6 @@ import argparse
 import dataclasses
 import datetime as _dt
 import hashlib
-import inspect
 import json
 import math
 import os
@@ -72,7 +71,11 @@ from experiments import claims as C
 from experiments import plots, rundir
 from wpjax import data as wdata
 from wpjax.algos.base import Policy
-from wpjax.train import TrainConfig, fit
+from wpjax.checkpoint import CheckpointStore
+from wpjax.errors import FingerprintMismatch, UserError
+from wpjax.fingerprint import training_fingerprint
+from wpjax.runs import CKPT_DIR, RUN_CONFIG
+from wpjax.train import TrainConfig, fit, load
 
 EvaluateFn = Callable[[int, Any], Mapping[str, Any]]
 """A learning-curve point: `(step, eval_params) -> {metric: (n_seeds,)}` (wpjax.train.fit)."""
@@ -86,10 +89,13 @@ EVALS_DIR = "evals"
 TABLE_PRESETS = ("gpu", "cpu")
 """Presets whose bundle goes to the repository's results/ by default."""
 REPO_RESULTS = rundir.REPO / "results"
+FRESH_CHUNK_SECONDS = 60.0
+"""What a new chunk spends before its first step (process start, imports, restore): a part
+is put off to the next chunk only when it fits in one after this."""
 _FORMAT = 1
 
 
-class ProtocolError(ValueError):
+class ProtocolError(UserError):
     """A table run that cannot go on as asked; the message names the flag or file and the fix."""
 
 
@@ -315,21 +321,8 @@ def _jsonable(value: Any) -> Any:
 def training_digest(policy: Policy, train: TrainConfig, dataset: wdata.EpisodeDataset,
                     seeds: Sequence[int]) -> str:
     """The SHA-256 of what determines a trained method: `wpjax.fingerprint`'s training
-    fingerprint (policy and train configs, the dataset's arrays, the seeds)."""
-    try:
-        from wpjax.fingerprint import training_fingerprint
-    except ImportError:  # a wpjax.train without run fingerprints
-        h = hashlib.sha256()
-        for name in ("obs", "action", "episode_ends"):
-            x = np.ascontiguousarray(np.asarray(getattr(dataset, name),
-                                                np.int64 if name == "episode_ends"
-                                                else np.float32))
-            h.update(f"{name}:{x.shape};".encode())
-            h.update(memoryview(x).cast("B"))
-        text = _canonical({"policy": repr(policy.config), "name": policy.name,
-                           "train": repr(train), "dataset": h.hexdigest(),
-                           "seeds": [int(s) for s in seeds]})
-        return hashlib.sha256(text.encode()).hexdigest()
+    fingerprint (policy and train configs, the dataset's arrays, the seeds), the same digest
+    `fit` records in the method's config.json."""
     return training_fingerprint(policy, train, dataset, [int(s) for s in seeds]).digest
 
 
@@ -607,6 +600,21 @@ def lower_and_compile(fn: Callable[..., Any], *args: Any) -> bool:
     return True
 
 
+def enable_compilation_cache(directory: str | os.PathLike) -> Path | None:
+    """Keep compiled programs in JAX's persistent compilation cache at `directory` (unless
+    JAX_COMPILATION_CACHE_DIR already names one), so that the chunks of a table after the
+    first load the train, curve and evaluation programs instead of compiling them again;
+    returns the cache directory in use (None when JAX has no such option)."""
+    env = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    path = Path(env) if env else Path(directory)
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    except AttributeError:
+        return None
+    return path
+
+
 class Precompiled:
     """`build()` (e.g. `lower_and_compile` calls) running in a daemon thread: XLA compiles while
     the main thread trains (on a GPU the host is otherwise idle). `wait()` joins it and
@@ -638,10 +646,6 @@ class Precompiled:
 # ----------------------------------------------------------------------------- training
 
 
-def _fit_supports_curves() -> bool:
-    return "evaluate_fn" in inspect.signature(fit).parameters
-
-
 def _train(spec: TableSpec, method: MethodRun, mdir: Path, *, max_seconds: float | None,
            progress: bool, stop_at: int | None = None) -> tuple[Any, list[dict]]:
     """fit the method (resuming its checkpoints) -> (FitResult, curve rows)."""
@@ -665,36 +669,18 @@ def _train(spec: TableSpec, method: MethodRun, mdir: Path, *, max_seconds: float
         return curve_fn(step, params)
 
     kw: dict[str, Any] = {}
-    if spec.curve is not None and _fit_supports_curves():
+    if spec.curve is not None:
         kw = {"evaluate_every": spec.evaluate_every, "evaluate_fn": curve}
     fr = fit(method.policy, method.train, spec.dataset, seeds=list(spec.seeds), run_dir=mdir,
              resume=True, progress=progress, max_seconds=max_seconds, stop_at=stop_at, **kw)
-    rows = list(getattr(fr, "curves", ()))
-    if spec.curve is not None and not kw and fr.finished:
-        # a fit without evaluation curves: the last point only, recorded here
-        rows = rundir.read_jsonl(mdir / "curves.jsonl")
-        if not rows or rows[-1].get("step") != fr.step:
-            t0 = time.perf_counter()
-            out = curve(fr.step, fr.trainer.eval_params(fr.states))
-            row = {"step": fr.step, "time": time.time(),
-                   **{k: np.asarray(v, np.float64).tolist() for k, v in out.items()},
-                   "eval_seconds": time.perf_counter() - t0}
-            rows = [row]
-            (mdir / "curves.jsonl").write_text(json.dumps(row) + "\n")
-    return fr, rows
+    return fr, list(fr.curves)
 
 
 def _finished(mdir: Path, method: MethodRun) -> bool:
-    """Whether the method's run directory holds the checkpoint of its last step (no training,
-    no curve point left to run)."""
-    ckpt = mdir / "ckpt"
-    if not ckpt.is_dir():
-        return False
-    steps = [int(p.name) for p in ckpt.iterdir() if p.name.isdigit()]
-    for sub in ("last", "best"):  # orbax managers' layout
-        if (ckpt / sub).is_dir():
-            steps += [int(p.name) for p in (ckpt / sub).iterdir() if p.name.isdigit()]
-    return bool(steps) and max(steps) >= method.train.steps
+    """Whether the method's run directory holds a committed checkpoint of its last step (no
+    training and no curve point left to run)."""
+    steps = CheckpointStore(mdir / CKPT_DIR).steps()
+    return bool(steps) and steps[-1] >= method.train.steps
 
 
 def _summary(arrays: Mapping[str, np.ndarray]) -> dict[str, Any]:
@@ -707,21 +693,26 @@ def _summary(arrays: Mapping[str, np.ndarray]) -> dict[str, Any]:
     return out
 
 
-def _budget_left(spec: TableSpec, chunk: _Chunk, method: str, what: str) -> float | None:
+def _estimate(spec: TableSpec, method: str, what: str) -> float | None:
+    """The budget's seconds for `what` of `method`: 'compile' (the train program's compile and
+    a first chunk of steps) or an evaluation's name; None without an estimate."""
     b = spec.budget
     if b is None or method not in b.methods:
         return None
     mb = b.methods[method]
     if what == "compile":
-        return mb.compile_seconds + 60.0
+        return mb.compile_seconds + mb.step_seconds * spec.methods[0].train.log_every
     return mb.eval_seconds.get(what)
 
 
 def _stop_before(spec: TableSpec, chunk: _Chunk, method: str, what: str) -> bool:
-    """True when the estimate of `what` ('compile' or an evaluation) does not fit in the
-    chunk's time left (always False without max_seconds or an estimate)."""
-    left, need = chunk.left(), _budget_left(spec, chunk, method, what)
-    return left is not None and need is not None and need > left
+    """True when the estimate of `what` does not fit in the chunk's time left but would fit
+    in a fresh chunk (a part longer than a chunk runs where it starts); always False without
+    max_seconds or an estimate."""
+    left, need = chunk.left(), _estimate(spec, method, what)
+    if left is None or need is None or chunk.max_seconds is None:
+        return False
+    return need > left and need + FRESH_CHUNK_SECONDS <= chunk.max_seconds
 
 
 def run_table(
@@ -764,6 +755,9 @@ def run_table(
             if stopped is not None:
                 break
             done.append(method.key)
+        if stopped is None:
+            result.finished = True
+            finish_table(result, bundle_dir=bundle_dir, command=command)
     finally:
         chunk.close(stopped)
     if stopped is not None:
@@ -772,8 +766,6 @@ def run_table(
         print(f"stopped ({stopped}); continue with --resume --out {run_dir}", flush=True)
         result.stopped = stopped
         return result
-    result.finished = True
-    finish_table(result, bundle_dir=bundle_dir, command=command)
     rundir.save_status(run_dir, finished=True, table_seconds=round(chunk.table_seconds(), 1),
                        bundle=str(result.bundle))
     return result
@@ -800,8 +792,7 @@ def _run_method(spec: TableSpec, method: MethodRun, run_dir: Path, chunk: _Chunk
         result.evaluations[method.key] = saved
         result.curves[method.key] = rundir.read_jsonl(mdir / "curves.jsonl")
         return None
-    started = (mdir / "ckpt").is_dir() and any((mdir / "ckpt").iterdir())
-    if not started and _stop_before(spec, chunk, method.key, "compile"):
+    if not _finished(mdir, method) and _stop_before(spec, chunk, method.key, "compile"):
         return f"before training {method.key}: its compile would not fit in the time left"
     proj = _Projection(spec, chunk, method, done, 0)
     if spec.budget is not None:
@@ -843,12 +834,8 @@ def _run_method(spec: TableSpec, method: MethodRun, run_dir: Path, chunk: _Chunk
 
 def _raise_user(e: Exception, mdir: Path) -> None:
     """Re-raise a run-directory mismatch of fit as a one-line ProtocolError naming the flags."""
-    try:
-        from wpjax.errors import FingerprintMismatch
-    except ImportError:
-        return
     if isinstance(e, FingerprintMismatch):
-        diff = "; ".join(str(d) for d in getattr(e, "differences", [])[:3])
+        diff = "; ".join(str(d) for d in e.differences[:3])
         raise ProtocolError(f"{mdir} holds a training run of other settings ({diff}): choose a "
                             "new --out, or --restart to replace the run") from None
 
@@ -953,7 +940,7 @@ def method_dirs(run_dir: Path) -> list[str]:
     if not path.is_file():
         raise ProtocolError(f"--run {run_dir}: not a table run directory (no {RUN_FILE})")
     doc = json.loads(path.read_text())
-    return [m for m in doc.get("methods", []) if (Path(run_dir) / m / "config.json").is_file()]
+    return [m for m in doc.get("methods", []) if (Path(run_dir) / m / RUN_CONFIG).is_file()]
 
 
 def eval_tag(settings: Mapping[str, Any]) -> str:
@@ -971,8 +958,6 @@ def evaluate_run(spec: TableSpec, run_dir: Path, *, out_dir: Path | None = None,
     bundle go to `out_dir` (default `<run>/evals/<tag>`, tag from the evaluation settings),
     never over the run's own files.
     """
-    from wpjax.train import load
-
     run_dir = Path(run_dir)
     keys = method_dirs(run_dir)
     if not keys:

@@ -750,6 +750,9 @@ def run(args: argparse.Namespace) -> Path:
     run_dir = protocol.open_run_dir("pusht", preset.name, out=args.out, resume=args.resume,
                                     restart=args.restart)
     print(f"run directory: {run_dir}", flush=True)
+    if preset.budget is not None:  # a table preset, run in chunks: compile each program once
+        cache = protocol.enable_compilation_cache(rundir.RUNS / "jaxcache")
+        print(f"compilation cache: {cache}", flush=True)
     t0 = time.time()
     spec = build_spec(preset, methods=methods, seeds=seeds, dataset=dataset, n_envs=n_envs,
                       eval_seed=args.eval_seed, demos="dp" if args.zarr is not None else "expert")

@@ -24,11 +24,26 @@ def _demo_file(path):
     return path
 
 
-def test_tiny_run_writes_tables_plots_and_parses(tmp_path):
-    data = _demo_file(tmp_path / "demos.npz")
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A finished tiny table of DP-T, 2 seeds: (demo file, run directory)."""
+    base = tmp_path_factory.mktemp("pusht")
+    data = _demo_file(base / "demos.npz")
+    out = base / "run"
     exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(data),
               "--out", str(out)])
+    return data, out
+
+
+def _copy(run, tmp_path):
+    import shutil
+
+    shutil.copytree(run, tmp_path / "copy")
+    return tmp_path / "copy"
+
+
+def test_tiny_run_writes_tables_plots_bundle_and_parses(tiny_run):
+    _, out = tiny_run
     table = json.loads((out / "results.json").read_text())
     rows = {r["method"]: r for r in table["rows"]}
     assert "DP-Transformer" in rows and rows["DP-Transformer (paper, reference)"]["reference"]
@@ -40,25 +55,93 @@ def test_tiny_run_writes_tables_plots_and_parses(tmp_path):
         assert len(list(csv.DictReader(fh))) == 2  # the measured row and its paper reference
     per_seed = json.loads((out / "results_per_seed.json").read_text())
     assert len(per_seed["per_seed"]["dp_t"]["score"]) == 2
-    assert per_seed["run"]["commit"]
-    for name in ("training_curves.png", "coverage_histogram.png", "rollouts_dp_t.png"):
+    assert per_seed["run"]["commit"] and per_seed["budget"].startswith("tiny preset: 4 steps")
+    for name in ("training_curves.png", "coverage_histogram.png", "rollouts_dp_t.png",
+                 "learning_curves.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "rollout_dp_t.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
     assert json.loads((out / "status.json").read_text())["finished"] is True
     assert "| DP-Transformer |" in (out / "results.md").read_text()
+    curves = [json.loads(x) for x in (out / "dp_t" / "curves.jsonl").read_text().splitlines()]
+    assert [c["step"] for c in curves] == [2, 4] and len(curves[0]["score"]) == 2
+    bundle = out / "bundle" / "pusht-tiny"  # a tiny run's bundle stays in its run directory
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    assert manifest["preset"] == "tiny" and manifest["claims"] == []  # one method: no claim
+    assert (bundle / "rollout.gif").is_file() and (bundle / "curves.png").is_file()
+    doc = json.loads((out / "dp_t" / "eval.json").read_text())
+    settings = doc["fingerprint"]["parts"]["settings"]
+    assert (settings["eval_seed"], settings["n_envs"], settings["n_protocol"]) == (0, 4, 2)
+    assert settings["sampling"]["sampler"] == "ddim"
+    assert settings["sampling"]["num_inference_steps"] == 2
 
-    # --resume with only the evaluation files left (checkpoints gone, as on another machine):
-    # no training, no evaluation, the same table.
-    import shutil
 
-    for p in (out / "dp_t").iterdir():
+def test_resume_with_only_the_evaluation_files_trains_and_evaluates_nothing(tiny_run, tmp_path):
+    data, run = tiny_run
+    out = _copy(run, tmp_path)
+    before = json.loads((out / "results_per_seed.json").read_text())["per_seed"]["dp_t"]
+    for p in (out / "dp_t").iterdir():  # as on another machine: no checkpoints
         if p.name not in ("eval.npz", "eval.json"):
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
+            shutil_rm(p)
     exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(data),
               "--out", str(out), "--resume"])
     assert not (out / "dp_t" / "metrics.jsonl").exists()  # fit() never ran
     again = json.loads((out / "results_per_seed.json").read_text())["per_seed"]["dp_t"]
-    assert again["score"] == per_seed["per_seed"]["dp_t"]["score"]
+    assert again["score"] == before["score"]
+
+
+def shutil_rm(p):
+    import shutil
+
+    shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def test_other_data_is_refused_and_a_finished_run_is_not_replaced_silently(tiny_run, tmp_path):
+    from experiments import protocol
+
+    data, run = tiny_run
+    out = _copy(run, tmp_path)
+    other = tmp_path / "other.npz"
+    ds = wdata.load_npz(data)
+    wdata.save_npz(other, wdata.EpisodeDataset.create(ds.obs + 1.0, ds.action,
+                                                       ds.episode_ends))
+    with pytest.raises(protocol.ProtocolError, match="dataset.sha256"):
+        exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(other),
+                  "--out", str(out), "--resume"])
+    with pytest.raises(protocol.ProtocolError, match="holds a run: --resume continues it"):
+        exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(data),
+                  "--out", str(out)])
+
+
+def test_curve_points_equal_a_separate_evaluation_of_the_checkpoints(tiny_run):
+    import jax
+
+    from wpjax.train import load
+
+    data, out = tiny_run
+    spec = exp.build_spec(exp.tiny(), methods=["dp_t"], seeds=[0, 1], dataset=None, n_envs=4,
+                          eval_seed=0)
+    rows = {r["step"]: r for r in map(json.loads,
+                                      (out / "dp_t" / "curves.jsonl").read_text().splitlines())}
+    for step in (2, 4):  # the checkpoints kept at the curve steps
+        loaded = load(out / "dp_t", step=step)
+        like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), loaded.params)
+        point = spec.curve(spec.methods[0], like)(step, loaded.params)
+        for k in ("score", "success"):
+            np.testing.assert_allclose(point[k], rows[step][k], rtol=0, atol=1e-6)
+
+
+def test_eval_command_evaluates_the_checkpoints_without_touching_the_run(tiny_run):
+    _, out = tiny_run
+    before = {p: p.read_bytes() for p in out.glob("*.json")}
+    before.update({p: p.read_bytes() for p in (out / "dp_t").glob("eval.*")})
+    exp.main(["eval", "--run", str(out), "--n-envs", "3", "--eval-seed", "5"])
+    (folder,) = (out / "evals").iterdir()
+    table = json.loads((folder / "results.json").read_text())
+    assert "score (3 starts)" in table["columns"]
+    doc = json.loads((folder / "dp_t" / "eval.json").read_text())
+    assert doc["fingerprint"]["parts"]["settings"]["eval_seed"] == 5
+    assert (folder / "bundle" / "pusht-tiny" / "manifest.json").is_file()
+    assert {p: p.read_bytes() for p in before} == before  # the run's own files as they were
 
 
 def test_eval_dtype_flag_reaches_the_evaluated_policy():
