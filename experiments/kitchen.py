@@ -161,6 +161,9 @@ class KitchenPreset:
     (converted to optimiser steps from the dataset's training windows), else `train.steps`.
     `curve_points` learning-curve points per method (0: none), each on `curve_envs` envs per
     seed. `budget`: the table's time budget and the estimates `steps` was chosen from.
+    `precompile`: compile each method's curve and evaluation programs in a background thread
+    while it trains (on a GPU the host is otherwise idle; on a 2-core CPU it would slow the
+    training).
     """
 
     name: str
@@ -173,6 +176,7 @@ class KitchenPreset:
     curve_points: int = 0
     curve_envs: int = 0
     budget: protocol.Budget | None = None
+    precompile: bool = False  # compile a method's rollout programs while it trains (GPU)
     expert_batch: int = 128
     top_k: int = 10  # task orders in the plot
 
@@ -259,7 +263,7 @@ def quick() -> KitchenPreset:
 def tiny() -> KitchenPreset:
     """Smoke test (the test suite): 1-level 8-wide trunks, window 4, 6 demos, 10 steps, 4 envs
     per seed, learning-curve points at steps 5 and 10 on 4 envs (the final evaluation's
-    compiled program serves the curves)."""
+    compiled program serves the curves, compiled in the background as on a GPU)."""
     gpt = MinGPTConfig.quick(n_layer=1, n_head=1, n_embd=8)
     wav = WaveletConfig.quick(n_levels=1, n_head=1, n_embd=8)
     common_bet = dict(n_bins=4, window=4, offset_scale=10.0, kmeans_iters=5)
@@ -282,6 +286,7 @@ def tiny() -> KitchenPreset:
         steps=10,
         curve_points=2,
         curve_envs=4,
+        precompile=True,  # the gpu preset's path, checked by the tests
         expert_batch=6,
         top_k=5,
     )
@@ -395,6 +400,7 @@ def gpu(steps: int = GPU_STEPS) -> KitchenPreset:
         curve_points=8,
         curve_envs=256,
         budget=GPU_BUDGET,
+        precompile=True,
         expert_batch=283,
         top_k=10,
     )
@@ -837,12 +843,32 @@ def build_spec(
         return {"protocol": EVAL_PROTOCOL, "env": env_settings(env), "n_envs": int(n_envs),
                 "eval_seed": int(eval_seed)}
 
+    pending: dict[str, protocol.Precompiled] = {}
+
+    def wait(m: protocol.MethodRun) -> None:
+        if m.key in pending:
+            pending.pop(m.key).wait()
+
+    def prepare(m: protocol.MethodRun, like: Any) -> None:
+        if not preset.precompile:
+            return
+        evs = [evaluators_of(m)(n_envs, jax.random.PRNGKey(eval_seed))]
+        if preset.curve_points:
+            evs.append(evaluators_of(m)(preset.curve_envs, curve_key()))
+
+        def build() -> None:
+            for ev in {id(e.program): e for e in evs}.values():  # each program once
+                protocol.lower_and_compile(ev.program, like, ev.policy_key, ev.starts)
+
+        pending[m.key] = protocol.Precompiled.start(build)
+
     def run_eval(m: protocol.MethodRun, params: Any) -> dict[str, np.ndarray]:
+        wait(m)
         orders = evaluators_of(m)(n_envs, jax.random.PRNGKey(eval_seed))(params)
         return {"task_order": orders, **curve_metrics(orders)}
 
     evaluation = protocol.Evaluation(
-        name=EVALUATION, settings=settings, run=run_eval,
+        name=EVALUATION, settings=settings, run=run_eval, prepare=prepare,
         what=f"evaluating on {n_envs} shared starts x {n_seeds} seeds")
     policies = {m: make_policy(m, preset.policy_config(m)) for m in table.methods}
     if steps is None and preset.steps is None and preset.epochs and dataset is not None:
@@ -859,7 +885,13 @@ def build_spec(
     if every is not None:
         def curve(m: protocol.MethodRun, like: Any) -> protocol.EvaluateFn:
             del like
-            return make_curve_fn(evaluators_of(m)(preset.curve_envs, curve_key()))
+            point = make_curve_fn(evaluators_of(m)(preset.curve_envs, curve_key()))
+
+            def fn(step: int, params: Any) -> dict[str, np.ndarray]:
+                wait(m)  # a program compiling in the background: not compiled twice
+                return point(step, params)
+
+            return fn
 
     label = budget_label(preset.name, steps=runs[0].train.steps, n_seeds=n_seeds,
                          n_envs=n_envs)
@@ -1042,6 +1074,9 @@ def run(args: argparse.Namespace) -> Path:
     except protocol.ProtocolError as e:
         raise SystemExit(f"error: {e}") from None
     print(f"run directory: {run_dir}", flush=True)
+    if preset.budget is not None:  # a table preset, run in chunks: compile each program once
+        print(f"compilation cache: {protocol.enable_compilation_cache(rundir.RUNS / 'jaxcache')}",
+              flush=True)
     data_path = Path(args.data) if args.data else default_data_path(preset.n_demos,
                                                                      args.data_seed)
     dataset = load_or_collect(data_path, preset.n_demos, seed=args.data_seed,

@@ -408,14 +408,14 @@ def test_chunked_equals_unchained(tiny_run, tmp_path, monkeypatch):
     out = tmp_path / "chunked"
     argv = ["--preset", "tiny", "--seeds", "2", "--out", str(out), "--data", str(data),
             "--methods", "bet"]
-    real_fit = protocol.fit
-    monkeypatch.setattr(protocol, "fit", functools.partial(real_fit, stop_at=5))
+    real = protocol.run_table
+    monkeypatch.setattr(protocol, "run_table", functools.partial(real, stop_at=5))
     X.main(argv)
     status = json.loads((out / "status.json").read_text())
     assert not status["finished"] and "step 5 of 10" in status["stopped"]
     assert [r["step"] for r in rundir.read_jsonl(out / "bet" / "curves.jsonl")] == [5]
     assert not (out / "bet" / f"{X.EVALUATION}.npz").exists()
-    monkeypatch.setattr(protocol, "fit", real_fit)
+    monkeypatch.setattr(protocol, "run_table", real)
     X.main(argv + ["--resume"])
     assert json.loads((out / "status.json").read_text())["finished"]
     assert len(rundir.read_jsonl(out / protocol.CHUNKS_FILE)) == 2
