@@ -19,8 +19,8 @@ coverage > 0.95: the metrics of `experiments.pusht` on the MJX env.
 All seeds' envs are stepped together: one policy call per round for the (n_seeds, n_starts)
 batch (params with a leading seed axis, vmapped), then every worker steps its share of the
 envs. gym-pusht imports pygame and cv2 at import time, so it needs gymnasium, pymunk (and
-cffi, pycparser), shapely, pygame and opencv-python (or opencv-python-headless, which also
-provides cv2) and their numpy; `WHEELS` lists them. Workers are spawned processes that import
+cffi), shapely, pygame and opencv-python (or opencv-python-headless, which also provides cv2)
+and numpy; `WHEELS` lists them. Workers are spawned processes that import
 this module, which imports neither JAX nor MuJoCo at module level.
 """
 
@@ -38,11 +38,12 @@ import numpy as np
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
-WHEELS = ("gym-pusht", "gymnasium", "cloudpickle", "farama-notifications",
-          "typing-extensions", "pymunk", "cffi", "pycparser", "shapely", "pygame",
-          "opencv-python")
-"""What `import gym_pusht` needs besides numpy (opencv-python-headless can stand in for
-opencv-python: both provide cv2)."""
+WHEELS = ("gym-pusht", "gymnasium", "farama-notifications", "typing-extensions", "pymunk",
+          "cffi", "shapely", "pygame", "opencv-python")
+"""What `import gym_pusht` and stepping its env import besides numpy (checked with
+sys.modules): opencv-python-headless can stand in for opencv-python (both provide cv2);
+pip's resolver also asks for cloudpickle (gymnasium) and pycparser (cffi), which are not
+imported here (`pip install --no-deps` can leave them out)."""
 HINT = (
     "gym-pusht is not importable. Install it (not a wpjax dependency): `pip install gym-pusht` "
     f"(it pulls {', '.join(WHEELS[1:])}); where pip cannot reach the internet, install "

@@ -1,7 +1,9 @@
 """Push-T end to end: expert demos -> DP-Transformer and DP-Wavelet over vmapped seeds -> MJX eval.
 
     python -m experiments.pusht                      # quick preset: 2-core CPU, ~10 minutes
-    python -m experiments.pusht --seeds 3 --preset paper --max-seconds 540 --out runs/pt --resume
+    python -m experiments.pusht --preset gpu --out runs/pusht-gpu --max-seconds 530 --resume
+    python -m experiments.pusht --preset cpu --out runs/pusht-cpu     # the table on a CPU
+    python -m experiments.pusht eval --run runs/pusht-gpu --eval-sampler ddim-10
     python -m experiments.pusht collect --n-demos 200 --data demos.npz
     python -m experiments.pusht --zarr pusht_cchi_v7_replay.zarr   # train on DP's original demos
 
@@ -11,11 +13,16 @@ original human demos, so the paper's numbers are printed only as references. Per
 the mean max-coverage score (Diffusion Policy's Push-T metric: per episode the max over time of
 clip(coverage / 0.95, 0, 1)) and the success rate (coverage > 0.95 at some step), on N random
 starts and on the 50 starts of the original evaluation protocol (the states DP's PushTEnv draws
-for its test seeds 100000..100049, set with the original's legacy reset). Tables, JSON/CSV,
-training curves, a coverage histogram and rollout strips/GIFs land in the run directory that
-is printed last. Each finished method also leaves `<method>/eval.npz` (a few hundred KB): with
-`--resume` a method whose eval.npz matches the settings is neither trained nor evaluated again,
-so copying those files (without the large checkpoints) is enough to continue a run elsewhere.
+for its test seeds 100000..100049, set with the original's legacy reset); the gpu and cpu
+presets also roll every trained policy out on the original env (gym-pusht) from those 50
+starts. The run is a table of experiments.protocol (docs/evaluation.md, "Protocol"): every
+method trains for the same steps with learning curves; each finished method leaves its
+evaluation with a fingerprint of what determined it (`<method>/eval.npz` + `eval.json`, a few
+hundred KB), reused by `--resume` only when it matches, so copying those files (without the
+large checkpoints) is enough to continue a run elsewhere; the claim DP-Wavelet > DP-T is
+decided (difference, 95% CI, verdict) in a result bundle (results/pusht-<preset>/ for gpu and
+cpu). Tables, JSON/CSV, curves, a coverage histogram and rollout strips/GIFs land in the run
+directory that is printed last.
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ the learning curve is the mean action. Everything compiles in seconds on the CPU
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -32,6 +33,7 @@ def _dataset(seed: int = 0) -> wdata.EpisodeDataset:
         rng.uniform(0, 512, (n, 2)).astype(np.float32), np.array([24, 48], np.int64))
 
 
+@functools.cache
 def _policy(width: int):
     trunk = TDiffConfig.quick(horizon=8, n_obs_steps=2, n_layer=1, n_head=1, n_emb=width)
     cfg = dataclasses.replace(diffusion.quick(), trunk=trunk, horizon=8, n_obs_steps=2,
@@ -42,14 +44,23 @@ def _policy(width: int):
 OBS = np.random.default_rng(1).uniform(0, 512, (N_ROLLOUTS, 2, 20)).astype(np.float32)
 
 
+@functools.cache
+def _sampler(policy):
+    """jit of (params (n_seeds, ...), key) -> (n_seeds, N_ROLLOUTS, 2) first actions."""
+    def sample(params, key):
+        keys = jax.random.split(key, N_ROLLOUTS)
+
+        def one(p):
+            return jax.vmap(lambda o, k: policy.act(p, o, key=k)[0])(OBS, keys)
+
+        return jax.vmap(one)(params)
+
+    return jax.jit(sample)
+
+
 def _actions(policy, params, seed: int) -> np.ndarray:
     """(n_seeds, N_ROLLOUTS, 2): the first action of each rollout's observation."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), N_ROLLOUTS)
-
-    def one(p):
-        return jax.vmap(lambda o, k: policy.act(p, o, key=k)[0])(OBS, keys)
-
-    return np.asarray(jax.vmap(one)(params), np.float64)
+    return np.asarray(_sampler(policy)(params, jax.random.PRNGKey(seed)), np.float64)
 
 
 def make_spec(dataset, *, eval_seed: int = 0, calls: dict | None = None, steps: int = 4,
@@ -269,3 +280,28 @@ def test_curve_series_lays_rows_out_per_metric():
     s = protocol.curve_series(rows)
     np.testing.assert_array_equal(s["score"]["a"]["steps"], [2, 4])
     np.testing.assert_array_equal(s["score"]["a"]["values"], [[0.1, 0.3], [0.2, 0.4]])
+
+
+def test_precompiled_programs_are_found_by_their_first_call_and_errors_come_back(caplog):
+    import logging
+
+    f = jax.jit(lambda x: (x * 2.0).sum())
+    like = jax.ShapeDtypeStruct((3,), np.float32)
+    done = protocol.Precompiled.start(lambda: protocol.lower_and_compile(f, like))
+    done.wait()
+
+    def compiles(x):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+            f(x)
+        return [r for r in caplog.records if "Compiling" in r.getMessage()]
+
+    assert compiles(np.ones(3, np.float32)) == []  # compiled in the background already
+    assert compiles(np.ones(4, np.float32))  # another shape compiles at its call
+    assert protocol.lower_and_compile(lambda x: x, like) is False  # nothing to lower
+
+    def broken():
+        raise RuntimeError("no such program")
+
+    with pytest.raises(RuntimeError, match="no such program"):
+        protocol.Precompiled.start(broken).wait()

@@ -112,22 +112,36 @@ def test_other_data_is_refused_and_a_finished_run_is_not_replaced_silently(tiny_
                   "--out", str(out)])
 
 
-def test_curve_points_equal_a_separate_evaluation_of_the_checkpoints(tiny_run):
+def test_curve_points_and_evaluation_equal_separate_ones_of_the_checkpoints(tiny_run):
+    """The curve rows are what the curve program gives on the checkpoints of their steps;
+    compiled ahead of time in a background thread (the gpu preset's way), the curve and
+    evaluation programs give the run's numbers."""
     import jax
 
     from wpjax.train import load
 
     data, out = tiny_run
-    spec = exp.build_spec(exp.tiny(), methods=["dp_t"], seeds=[0, 1], dataset=None, n_envs=4,
+    early = dataclasses.replace(exp.tiny(), precompile=True)
+    spec = exp.build_spec(early, methods=["dp_t"], seeds=[0, 1], dataset=None, n_envs=4,
                           eval_seed=0)
     rows = {r["step"]: r for r in map(json.loads,
                                       (out / "dp_t" / "curves.jsonl").read_text().splitlines())}
+    point_of = None
     for step in (2, 4):  # the checkpoints kept at the curve steps
         loaded = load(out / "dp_t", step=step)
-        like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), loaded.params)
-        point = spec.curve(spec.methods[0], like)(step, loaded.params)
+        if point_of is None:  # one curve program, as the run built
+            like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                loaded.params)
+            point_of = spec.curve(spec.methods[0], like)
+        point = point_of(step, loaded.params)
         for k in ("score", "success"):
             np.testing.assert_allclose(point[k], rows[step][k], rtol=0, atol=1e-6)
+    evaluation = spec.evaluations[0]
+    evaluation.prepare(spec.methods[0], like)  # compiles in the background
+    got = evaluation.run(spec.methods[0], loaded.params)
+    with np.load(out / "dp_t" / "eval.npz") as saved:
+        for k in ("max_reward", "rollout_success", "score", "protocol_score"):
+            np.testing.assert_allclose(got[k], saved[k], rtol=0, atol=1e-6)
 
 
 def test_eval_command_evaluates_the_checkpoints_without_touching_the_run(tiny_run):
