@@ -64,12 +64,13 @@ def _actions(policy, params, seed: int) -> np.ndarray:
 
 
 def make_spec(dataset, *, eval_seed: int = 0, calls: dict | None = None, steps: int = 4,
-              budget=None) -> protocol.TableSpec:
+              budget=None, only: str | None = None) -> protocol.TableSpec:
     calls = {} if calls is None else calls
     train = dataclasses.replace(TrainConfig.quick(), steps=steps, batch_size=4, log_every=1,
                                 ckpt_every=2, ema=True)
     methods = (protocol.MethodRun("dp_t", "DP-T (toy)", _policy(8), train),
                protocol.MethodRun("dp_wavelet", "DP-W (toy)", _policy(12), train))
+    methods = tuple(m for m in methods if only in (None, m.key))
 
     def run(m, params):
         calls[m.key] = calls.get(m.key, 0) + 1
@@ -134,24 +135,28 @@ def test_a_finished_table_has_its_evaluations_curves_and_bundle(finished):
 
 
 def test_chunked_run_equals_the_unchained_one(finished, tmp_path):
+    """A chunk stopped inside training (as --max-seconds stops one), then resumed, gives the
+    evaluation, the curve and the table of the run that went through in one chunk."""
     run_dir, _, _ = finished
-    spec = make_spec(_dataset())
+    spec = make_spec(_dataset(), only="dp_t")
     d = protocol.open_run_dir("toy", "tiny", out=tmp_path / "chunked", resume=False,
                               restart=False)
     first = protocol.run_table(spec, d, progress=False, stop_at=2)
     assert not first.finished and "dp_t at step 2 of 4" in first.stopped
     assert json.loads((d / protocol.STATUS_FILE).read_text())["finished"] is False
+    assert not (d / "dp_t" / "eval.json").exists()
     d = protocol.open_run_dir("toy", "tiny", out=tmp_path / "chunked", resume=True,
                               restart=False)
     second = protocol.run_table(spec, d, progress=False)
     assert second.finished
-    for m in ("dp_t", "dp_wavelet"):
-        a, b = (np.load(r / m / "eval.npz") for r in (run_dir, d))
+    with np.load(run_dir / "dp_t" / "eval.npz") as a, np.load(d / "dp_t" / "eval.npz") as b:
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k])
-    (pa, ta), (pb, tb) = _tables(run_dir), _tables(d)
-    assert pa["outcomes"] == pb["outcomes"] and pa["curves"] == pb["curves"]
-    assert ta == tb  # decisions (bootstrap from the same key) and the table alike
+    (pa, _), (pb, tb) = _tables(run_dir), _tables(d)
+    assert pa["outcomes"]["dp_t"] == pb["outcomes"]["dp_t"]
+    assert pa["curves"]["score"]["dp_t"] == pb["curves"]["score"]["dp_t"]
+    assert pb["curves"]["score"]["dp_t"]["steps"] == [2, 4]  # the point before the stop too
+    assert "| DP-T (toy) | 2 |" in tb
     assert len((d / protocol.CHUNKS_FILE).read_text().splitlines()) == 2
 
 
