@@ -134,6 +134,7 @@ def test_bet_registry_and_presets():
 # ----------------------------------------------------------------------------- diffusion
 
 from wpjax.algos import diffusion  # noqa: E402
+from wpjax.sampling import SamplingOptions  # noqa: E402
 
 
 def test_squaredcos_schedule_closed_form():
@@ -145,7 +146,7 @@ def test_squaredcos_schedule_closed_form():
     np.testing.assert_allclose(s.alphas_cumprod[:-1], f((i + 1) / t_steps) / f(0), rtol=1e-5)
     assert s.betas[-1] == pytest.approx(0.999)
     assert np.all(s.betas <= 0.999) and np.all(np.diff(s.betas) > 0)
-    np.testing.assert_array_equal(diffusion.inference_timesteps(100, 10)[:3], [90, 80, 70])
+    np.testing.assert_array_equal(diffusion.denoising_timesteps(100, 10)[:3], [90, 80, 70])
 
 
 @pytest.mark.parametrize("sampler,n_train,steps", [("ddpm", 1000, 1000), ("ddim", 1000, 1000),
@@ -160,7 +161,7 @@ def test_sampler_recovers_gaussian(sampler, n_train, steps):
         return jnp.sqrt(1 - a) * (x - jnp.sqrt(a) * mu) / (a * sd**2 + 1 - a)
 
     x = jax.jit(lambda k: diffusion.sample(eps_fn, (4000, 1), sched, key=k,
-                                           num_inference_steps=steps, sampler=sampler))(
+                                           denoising_steps=steps, sampler=sampler))(
         jax.random.PRNGKey(0))
     x = np.asarray(x)
     assert abs(x.mean() - mu) < 0.01
@@ -173,11 +174,50 @@ def test_sampler_recovers_gaussian(sampler, n_train, steps):
 def test_diffusion_config_checks():
     with pytest.raises(ValueError, match="horizon"):
         diffusion.DiffusionConfig(horizon=4, n_obs_steps=2, n_action_steps=4)
-    with pytest.raises(ValueError, match="sampler"):
-        diffusion.DiffusionConfig(sampler="euler")
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        SamplingOptions(sampler="euler")
+    for bad, match in ((dict(denoising_steps=0), "denoising_steps must be >= 1"),
+                       (dict(ddim_eta=-1.0), "ddim_eta must be >= 0"),
+                       (dict(ddim_eta=0.5), "applies to sampler='ddim' only"),
+                       (dict(dtype="bf16"), "dtype must be one of"),
+                       (dict(truncate="yes"), "truncate must be None, True or False")):
+        with pytest.raises(ValueError, match=match):
+            SamplingOptions(**bad)
+    for bad in (dict(denoising_steps=True), dict(denoising_steps=10.0), dict(ddim_eta="0")):
+        with pytest.raises(TypeError, match="must be an int|must be a number"):
+            SamplingOptions(**bad)
+    assert SamplingOptions(sampler="ddim", ddim_eta=0.5).ddim_eta == 0.5
+    with pytest.raises(ValueError, match=r"must be in \[1, num_train_timesteps=100\]"):
+        diffusion.DiffusionConfig(sampling=SamplingOptions(denoising_steps=101))
+    with pytest.raises(TypeError, match="sampling must be a wpjax.sampling.SamplingOptions"):
+        diffusion.DiffusionConfig(sampling={"sampler": "ddim"})
+    with pytest.raises(TypeError, match="denoising"):
+        SamplingOptions().replace(denoising=3)  # a misspelt field names itself
     p = diffusion.make_policy(diffusion.pusht())
     assert (p.obs_horizon, p.action_horizon, p.window, p.use_ema) == (2, 8, 16, True)
     assert (p.pad_before, p.pad_after) == (1, 7)
+
+
+def test_sampling_options_name_the_networks_choices_and_label_what_differs():
+    """SamplingOptions (JAX-free, for the CLIs) offers the network's own GELU and attention
+    forms, and its label names every option that differs from the defaults."""
+    from wpjax import sampling
+    from wpjax.nn import blocks
+
+    assert sampling.GELUS == blocks.GELUS and sampling.ATTN_IMPLS == blocks.ATTN_IMPLS
+    assert SamplingOptions(sampler="ddim", denoising_steps=10).label() == "ddim-10"
+    opts = SamplingOptions(sampler="ddim", denoising_steps=10, ddim_eta=0.5, dtype="bfloat16",
+                           gelu="tanh", truncate=False, condition_cache=False,
+                           attn_impl="reduce")
+    assert opts.label() == ("ddim-10 eta-0.5 bfloat16 tanh-gelu all-tokens "
+                            "condition-every-step reduce-attention")
+    assert sampling.parse_sampler("ddpm-100") == ("ddpm", 100)
+    for bad in ("ddim", "ddim-0", "euler-10", "ddim-x"):
+        with pytest.raises(ValueError, match="ddim-10 or ddpm-100"):
+            sampling.parse_sampler(bad)
+    cfg = diffusion.quick().with_sampling(dtype="bfloat16")
+    assert cfg.sampling == SamplingOptions(sampler="ddim", denoising_steps=10, dtype="bfloat16")
+    assert diffusion.quick().with_sampling(SamplingOptions()).sampling == SamplingOptions()
 
 
 DIFF_TRUNKS = {
@@ -190,7 +230,8 @@ DIFF_TRUNKS = {
 def test_diffusion_overfits_and_acts(trunk):
     ds = tiny_dataset()
     cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=4, n_obs_steps=2,
-                                    n_action_steps=2, num_inference_steps=10, sampler="ddim")
+                                    n_action_steps=2,
+                                    sampling=SamplingOptions(sampler="ddim", denoising_steps=10))
     pol = diffusion.make_policy(cfg)
     st, m, tr = overfit(pol, ds, 200, batch=32)
     first, last = m["eps_mse"][:10].mean(), m["eps_mse"][-20:].mean()
@@ -204,17 +245,11 @@ def test_diffusion_overfits_and_acts(trunk):
     if trunk == "wavelet":
         assert m["detail"][-1] > 0
     # the trained network sampled in bf16 (same weights, same keys) stays on float32's actions
-    bf16 = diffusion.make_policy(dataclasses.replace(cfg, inference_dtype="bfloat16"))
+    bf16 = diffusion.make_policy(cfg.with_sampling(dtype="bfloat16"))
     b = check_act(bf16, tr.eval_params(st), ds)
     assert b.dtype == jnp.float32
     err = np.abs(np.asarray(b) - np.asarray(a)).max(axis=(0, 1))
     assert np.all(err < 0.03 * span) and np.any(err > 0), (err, span)  # measured 0.5-1%
-
-
-def _dot_algorithms(stablehlo: str) -> tuple[int, int]:
-    """(dot_general ops, those with bf16 input rounding) in StableHLO text."""
-    dots = [ln for ln in stablehlo.splitlines() if "stablehlo.dot_general" in ln]
-    return len(dots), sum("lhs_precision_type = bf16" in ln for ln in dots)
 
 
 def _dot_dtypes(stablehlo: str) -> tuple[int, int]:
@@ -223,13 +258,13 @@ def _dot_dtypes(stablehlo: str) -> tuple[int, int]:
     return len(dots), sum(ln.split("->")[0].count("bf16") == 2 for ln in dots)
 
 
-def _sampling_and_loss(trunk: str, **numerics):
-    """A tiny DDIM-3 policy with `numerics` (inference_precision / inference_dtype): (jitted
-    act, its params and obs, StableHLO of act, StableHLO of the loss)."""
+def _sampling_and_loss(trunk: str, **options):
+    """A tiny DDIM-3 policy sampling with `options` (SamplingOptions fields): (jitted act, its
+    params and obs, StableHLO of act, StableHLO of the loss)."""
     ds = tiny_dataset()
     cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=4, n_obs_steps=2,
-                                    n_action_steps=2, num_inference_steps=3, sampler="ddim",
-                                    **numerics)
+                                    n_action_steps=2, sampling=SamplingOptions(
+                                        sampler="ddim", denoising_steps=3, **options))
     pol = diffusion.make_policy(cfg)
     params = pol.init(jax.random.PRNGKey(0), ds)
     o = jnp.asarray(ds.obs[:2])
@@ -241,26 +276,10 @@ def _sampling_and_loss(trunk: str, **numerics):
 
 
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
-def test_inference_precision_reaches_every_sampling_matmul_only(trunk):
-    """BF16_BF16_F32 marks each matmul of `act` (the sampler's network calls), none of `loss`."""
-    with pytest.raises(ValueError, match="inference_precision"):
-        diffusion.DiffusionConfig(inference_precision="bf16")
-    *_, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_precision="BF16_BF16_F32")
-    n, bf16 = _dot_algorithms(act_hlo)
-    assert n > 0 and bf16 == n
-    n, bf16 = _dot_algorithms(loss_hlo)
-    assert n > 0 and bf16 == 0
-    n, bf16 = _dot_algorithms(_sampling_and_loss(trunk)[3])
-    assert n > 0 and bf16 == 0
-
-
-@pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
-def test_inference_dtype_runs_every_sampling_matmul_in_bf16_only(trunk):
-    """inference_dtype='bfloat16': each matmul of `act` takes bf16 operands (no float32
+def test_sampling_dtype_runs_every_sampling_matmul_in_bf16_only(trunk):
+    """dtype='bfloat16': each matmul of `act` takes bf16 operands (no float32
     promotion anywhere in the network), `loss` keeps float32, actions come back float32."""
-    with pytest.raises(ValueError, match="inference_dtype"):
-        diffusion.DiffusionConfig(inference_dtype="bf16")
-    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_dtype="bfloat16")
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, dtype="bfloat16")
     n, bf16 = _dot_dtypes(act_hlo)
     assert n > 0 and bf16 == n
     assert act(params, o).dtype == jnp.float32
@@ -278,18 +297,18 @@ class _TrunkWithoutGelu:
 
 
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
-def test_inference_gelu_swaps_the_sampling_networks_gelu_only(trunk):
-    """inference_gelu='tanh': `act`'s decoder layers (and DP-Wavelet's fusers) use GELU's tanh
+def test_sampling_gelu_swaps_the_sampling_networks_gelu_only(trunk):
+    """gelu='tanh': `act`'s decoder layers (and DP-Wavelet's fusers) use GELU's tanh
     form (no erf left), the loss keeps the exact erf form, and the actions stay next to the
     exact form's; a bad form, or a trunk config without a `gelu` field, is an error."""
-    with pytest.raises(ValueError, match="gelu must be one of"):
-        diffusion.DiffusionConfig(inference_gelu="fast")
+    with pytest.raises(ValueError, match="gelu must be None or one of"):
+        SamplingOptions(gelu="fast")
     with pytest.raises(ValueError, match="gelu must be one of"):
         DPWaveletConfig(gelu="fast")
     with pytest.raises(ValueError, match="needs a trunk config with a `gelu` field"):
         diffusion.DiffusionConfig(trunk=_TrunkWithoutGelu(), horizon=4, n_action_steps=2,
-                                  inference_gelu="tanh")
-    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_gelu="tanh")
+                                  sampling=SamplingOptions(gelu="tanh"))
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, gelu="tanh")
     e_act, e_params, _, exact_hlo, exact_loss_hlo = _sampling_and_loss(trunk)
     erf = lambda hlo: hlo.count("chlo.erf") - hlo.count("chlo.erf_inv")  # noqa: E731 (not the sampler's normal draws)
     assert erf(exact_hlo) > 0 and erf(act_hlo) == 0
@@ -298,38 +317,18 @@ def test_inference_gelu_swaps_the_sampling_networks_gelu_only(trunk):
     assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 0.05 * (np.abs(b).max() + 1)
 
 
-def test_inference_conv_impl_swaps_the_sampling_networks_convolutions_only():
-    """inference_conv_impl='conv': `act`'s DP-Wavelet convolutions are lax convolutions, the
-    loss keeps the trunk's matmul form, the parameters are the same and so are the actions (to
-    float rounding); a bad value or a trunk without convolutions is an error."""
-    with pytest.raises(ValueError, match="inference_conv_impl must be None or one of"):
-        diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["wavelet"], horizon=4, n_action_steps=2,
-                                  inference_conv_impl="fft")
-    with pytest.raises(ValueError, match="needs a trunk config with a `conv_impl` field"):
-        diffusion.DiffusionConfig(inference_conv_impl="conv")  # DP-T: no convolutions
-    assert DIFF_TRUNKS["wavelet"].conv_impl == "matmul"
-    act, params, o, act_hlo, loss_hlo = _sampling_and_loss("wavelet", inference_conv_impl="conv")
-    m_act, m_params, _, m_hlo, m_loss_hlo = _sampling_and_loss("wavelet")
-    convs = lambda hlo: hlo.count("stablehlo.convolution")  # noqa: E731
-    assert convs(act_hlo) > 0 and convs(m_hlo) == 0
-    assert convs(loss_hlo) == convs(m_loss_hlo) == 0
-    chex.assert_trees_all_equal(params, m_params)
-    a, b = np.asarray(act(params, o)), np.asarray(m_act(m_params, o))
-    assert np.all(np.isfinite(a)) and np.abs(a - b).max() < 1e-5 * (np.abs(b).max() + 1)
-
-
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
-def test_inference_attn_impl_swaps_the_sampling_networks_attentions_only(trunk):
-    """inference_attn_impl='reduce': `act`'s attentions have no batched matmuls left, the
+def test_sampling_attn_impl_swaps_the_sampling_networks_attentions_only(trunk):
+    """attn_impl='reduce': `act`'s attentions have no batched matmuls left, the
     loss keeps the einsum form, the parameters are the same and so are the actions (to float
     rounding); a bad value or a trunk config without an `attn_impl` field is an error."""
-    with pytest.raises(ValueError, match="attn_impl must be one of"):
-        diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], inference_attn_impl="flash")
+    with pytest.raises(ValueError, match="attn_impl must be None or one of"):
+        SamplingOptions(attn_impl="flash")
     with pytest.raises(ValueError, match="needs a trunk config with an `attn_impl` field"):
         diffusion.DiffusionConfig(trunk=_TrunkWithoutGelu(), horizon=4, n_action_steps=2,
-                                  inference_attn_impl="reduce")
+                                  sampling=SamplingOptions(attn_impl="reduce"))
     assert DIFF_TRUNKS[trunk].attn_impl == "einsum"
-    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, inference_attn_impl="reduce")
+    act, params, o, act_hlo, loss_hlo = _sampling_and_loss(trunk, attn_impl="reduce")
     e_act, e_params, _, e_hlo, e_loss_hlo = _sampling_and_loss(trunk)
     batched = lambda hlo: sum("dot_general" in ln and "batching_dims" in ln  # noqa: E731
                               for ln in hlo.splitlines())
@@ -342,16 +341,17 @@ def test_inference_attn_impl_swaps_the_sampling_networks_attentions_only(trunk):
 
 @pytest.mark.parametrize("trunk", ["tdiff", "wavelet"])
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
-def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler, trunk):
+def test_sampling_truncate_samples_the_same_actions_on_fewer_tokens(sampler, trunk):
     """Causal DP-T and DP-Wavelet: `act` runs the network on n_obs_steps - 1 + n_action_steps
     tokens (by default) and returns the full-horizon sampler's actions from the same key, to
     float rounding (no token depends on a later one: test_nn's causality tests); non-causal
     trunks keep every token, and requiring it of them is an error."""
     ds = tiny_dataset()
     cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS[trunk], horizon=8, n_obs_steps=2,
-                                    n_action_steps=3, num_inference_steps=4, sampler=sampler)
+                                    n_action_steps=3,
+                                    sampling=SamplingOptions(sampler=sampler, denoising_steps=4))
     assert diffusion.sampled_tokens(cfg) == 4
-    full_cfg = dataclasses.replace(cfg, inference_truncate=False)
+    full_cfg = cfg.with_sampling(truncate=False)
     assert diffusion.sampled_tokens(full_cfg) == 8
     pol, full = diffusion.make_policy(cfg), diffusion.make_policy(full_cfg)
     params = pol.init(jax.random.PRNGKey(0), ds)
@@ -377,7 +377,7 @@ def test_inference_truncate_samples_the_same_actions_on_fewer_tokens(sampler, tr
         assert not diffusion.truncation_is_exact(bad)
         assert diffusion.sampled_tokens(dataclasses.replace(cfg, trunk=bad)) == 8
         with pytest.raises(ValueError, match=f"needs a causal DP-T or DP-Wavelet.*{off}=False"):
-            dataclasses.replace(cfg, trunk=bad, inference_truncate=True)
+            dataclasses.replace(cfg, trunk=bad, sampling=cfg.sampling.replace(truncate=True))
 
 
 def _sub_jaxprs(params: dict):
@@ -415,15 +415,16 @@ def _scan_body(jaxpr):
 
 
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
-def test_inference_cache_condition_encodes_the_observations_once(sampler):
+def test_sampling_condition_cache_encodes_the_observations_once(sampler):
     """DP-T: `act` computes the observations' cross-attention keys and values once per call
     (by default): the same actions as encoding the whole memory at every denoising step, and
     under vmap over envs the denoising loop no longer runs the condition encoder or the memory
     projections per env (only the time token's, which all envs share)."""
     ds = tiny_dataset()
     cfg = diffusion.DiffusionConfig(trunk=DIFF_TRUNKS["tdiff"], horizon=8, n_obs_steps=2,
-                                    n_action_steps=3, num_inference_steps=4, sampler=sampler)
-    off_cfg = dataclasses.replace(cfg, inference_cache_condition=False)
+                                    n_action_steps=3,
+                                    sampling=SamplingOptions(sampler=sampler, denoising_steps=4))
+    off_cfg = cfg.with_sampling(condition_cache=False)
     assert diffusion.caches_condition(cfg) and not diffusion.caches_condition(off_cfg)
     pol, off = diffusion.make_policy(cfg), diffusion.make_policy(off_cfg)
     params = pol.init(jax.random.PRNGKey(0), ds)
@@ -441,8 +442,9 @@ def test_inference_cache_condition_encodes_the_observations_once(sampler):
     # per env and step, no longer: the obs embedding, the encoder MLP (fc, out) and every
     # layer's memory keys and values
     assert per_step["off"] - per_step["cache"] == 3 + 2 * DIFF_TRUNKS["tdiff"].n_layer
-    with pytest.raises(ValueError, match="inference_cache_condition=True needs a DP-T"):
-        dataclasses.replace(cfg, trunk=DIFF_TRUNKS["wavelet"], inference_cache_condition=True)
+    with pytest.raises(ValueError, match="sampling.condition_cache=True needs a DP-T"):
+        dataclasses.replace(cfg, trunk=DIFF_TRUNKS["wavelet"],
+                            sampling=cfg.sampling.replace(condition_cache=True))
     wavelet = dataclasses.replace(cfg, trunk=DIFF_TRUNKS["wavelet"], horizon=4, n_action_steps=2)
     assert not diffusion.caches_condition(wavelet)
 

@@ -6,27 +6,22 @@ action window is noised at a uniform timestep and the trunk predicts the noise (
 MSE), + alpha * L_approx + beta * L_detail for the DP-Wavelet trunk.
 
 Inference: DDPM (fixed_small variance, clip_sample) or DDIM (eta configurable) over
-`num_inference_steps`, as diffusers' schedulers with `squaredcos_cap_v2` betas, inside
-`lax.scan`; executes predicted indices n_obs_steps-1 .. n_obs_steps-1+n_action_steps-1. With
-a causal DP-T or DP-Wavelet trunk no token depends on a later one, so the network runs on the
-first n_obs_steps-1+n_action_steps tokens only (`inference_truncate`; exact up to float
-rounding).
-`inference_precision` (e.g. "BF16_BF16_F32") sets the matmul algorithm of the network's
-calls at sampling time only; `inference_dtype="bfloat16"` runs those calls wholly in bf16
-(parameters cast once per policy call, activations bf16, LayerNorm statistics in f32) while
-the sampler's own update stays float32; `inference_gelu="tanh"` samples the trunk (DP-T or
-DP-Wavelet) with GELU's tanh form, which XLA fuses into the matmul before it on a GPU.
-Training and the loss keep float32, JAX's default and the exact GELU. A DP-T trunk's
-observation tokens enter only through its cross-attention keys and values, so sampling
-computes those once per policy call (`inference_cache_condition`; exact up to float
-rounding) and each denoising step encodes only the time token. `inference_conv_impl` picks
-the form of a DP-Wavelet trunk's convolutions at sampling time, `inference_attn_impl` that of
-the trunk's attentions (same function and parameters).
+`sampling.denoising_steps`, as diffusers' schedulers with `squaredcos_cap_v2` betas, inside
+`lax.scan`; executes predicted indices n_obs_steps-1 .. n_obs_steps-1+n_action_steps-1.
+`DiffusionConfig.sampling` (`wpjax.sampling.SamplingOptions`) holds everything about how
+`act` samples; each option is the same function of the same parameters or says that it
+changes the numerics. With a causal DP-T or DP-Wavelet trunk no token depends on a later one,
+so the network runs on the first n_obs_steps-1+n_action_steps tokens only (`truncate`; exact
+up to float rounding). A DP-T trunk's observation tokens enter only through its
+cross-attention keys and values, so sampling computes those once per policy call
+(`condition_cache`; exact up to float rounding) and each denoising step encodes only the time
+token. `dtype="bfloat16"` runs the network's calls wholly in bf16 while the sampler's own
+update stays float32; `gelu="tanh"` samples with GELU's tanh form; `attn_impl` picks the form
+of the trunk's attentions. Training and the loss keep float32 and the trained network.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 from collections.abc import Callable
@@ -44,13 +39,12 @@ from wpjax.algos.base import (
     check_obs_history,
     wavelet_aux_losses,
 )
-from wpjax.lifting import CONV_IMPLS
 from wpjax.nn import DPWaveletConfig, TDiffConfig
-from wpjax.nn.blocks import check_attn_impl, gelu_is_tanh
+from wpjax.sampling import SamplingOptions
 
 __all__ = [
     "DiffusionConfig",
-    "INFERENCE_DTYPES",
+    "SamplingOptions",
     "Schedule",
     "make_schedule",
     "squaredcos_cap_v2",
@@ -69,124 +63,59 @@ __all__ = [
 ]
 
 
-INFERENCE_DTYPES = (None, "float32", "bfloat16")
-
-
-# The sampling-time options that replace a field of the trunk config (DiffusionConfig field,
-# trunk config field, the trunk configs that have it): `make_policy` samples with the
-# replaced trunk, and `DiffusionConfig` checks that its trunk has the field.
+# The sampling options that replace a field of the trunk config (the field of both, the
+# trunk configs that have it): `make_policy` samples with the replaced trunk, and
+# `DiffusionConfig` checks that its trunk has the field.
 _TRUNK_OVERRIDES = (
-    ("inference_gelu", "gelu", "TDiffConfig, DPWaveletConfig"),
-    ("inference_conv_impl", "conv_impl", "DPWaveletConfig"),
-    ("inference_attn_impl", "attn_impl", "TDiffConfig, DPWaveletConfig"),
+    ("gelu", "TDiffConfig, DPWaveletConfig"),
+    ("attn_impl", "TDiffConfig, DPWaveletConfig"),
 )
 
 
 @dataclasses.dataclass(frozen=True)
 class DiffusionConfig:
-    """DP hyperparameters; `trunk` is TDiffConfig (DP-T) or DPWaveletConfig (ours)."""
+    """DP hyperparameters; `trunk` is TDiffConfig (DP-T) or DPWaveletConfig (ours).
+
+    `sampling` says how `act` samples (sampler, denoising steps, DDIM eta, the network's dtype,
+    GELU and attention forms, truncation, condition cache: `wpjax.sampling.SamplingOptions`);
+    training never reads it. Measured effects: BENCHMARKS.md, "Sampling options".
+    """
 
     trunk: Any = dataclasses.field(default_factory=TDiffConfig.quick)
     horizon: int = 8
     n_obs_steps: int = 2
     n_action_steps: int = 4
     num_train_timesteps: int = 100
-    num_inference_steps: int = 100
-    sampler: str = "ddpm"  # "ddpm" | "ddim"
-    ddim_eta: float = 0.0
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     alpha: float = 0.1  # L_approx weight (wavelet trunk only)
     beta: float = 0.1  # L_detail weight
-    # matmul algorithm of the trunk at sampling time (a jax.lax.DotAlgorithmPreset name, e.g.
-    # "BF16_BF16_F32": bf16 inputs, f32 accumulation); None keeps JAX's default (TF32 on
-    # recent NVIDIA GPUs, float32 on CPU). Changes the numerics; pays only where big matmuls
-    # bound the sampling (DP-T on Push-T at 16,384 envs gained nothing on an H100: BENCHMARKS).
-    # Convolutions have no algorithm presets: DP-Wavelet's conv_impl="conv" keeps them as is.
-    inference_precision: str | None = None
-    # compute dtype of the trunk at sampling time ("bfloat16"; None keeps float32): params are
-    # cast once per policy call, the network's inputs, activations and output are in that
-    # dtype, and the DDPM/DDIM update stays float32. Halves the memory traffic that bounds
-    # DP-T's sampling on a GPU (1.59x faster sampling at 16,384 envs on an H200: BENCHMARKS);
-    # changes the numerics (BENCHMARKS.md, GPU session 5, has the check against float32).
-    inference_dtype: str | None = None
-    # GELU form of the trunk at sampling time: None keeps the trained one; "tanh" samples with
-    # its approximation (the trunk config's `gelu` field: TDiffConfig, DPWaveletConfig), which
-    # XLA fuses into the matmul before it on a GPU. Same parameters; changes the numerics
-    # (1.13x faster DP-T sampling in bf16 at 16,384 envs on an H100; actions in [-1, 1] moved
-    # by at most 0.075 on untrained weights: BENCHMARKS.md, GPU session 6).
-    inference_gelu: str | None = None
-    # denoise only the first n_obs_steps - 1 + n_action_steps tokens at sampling time: with a
-    # causal DP-T trunk (causal self-attention, DP's memory mask, per-token stem, LayerNorms
-    # and head) or a causal DP-Wavelet trunk (the same, plus causal P/U convolutions, causal
-    # conv and GPT streams, per-token fusers) no token depends on a later one, so the executed
-    # actions are the same (up to float rounding) while the network runs on 9 of Push-T's 16
-    # tokens. None: on wherever that holds (`truncation_is_exact`); True: required (else a
-    # ValueError); False: all `horizon` tokens, as DP. The initial noise keeps its full
-    # shape, so the same key draws the same numbers either way.
-    inference_truncate: bool | None = None
-    # encode the observations' part of DP-T's condition memory (their tokens and every layer's
-    # cross-attention keys and values of them) once per policy call instead of at every
-    # denoising step; each step then encodes only the time token, which under vmap over envs
-    # all envs share. Same actions up to float rounding. None: on for a TDiffConfig trunk;
-    # True: required (else a ValueError); False: the network as trained, every step.
-    inference_cache_condition: bool | None = None
-    # the form of a DP-Wavelet trunk's convolutions at sampling time: "conv" (one
-    # `lax.conv_general_dilated` each) or "matmul" (one matmul of the K shifted copies, the
-    # train-step default: `wpjax.lifting.causal_conv1d`). The same function and parameters,
-    # so the same actions up to float rounding. None: the trunk's own `conv_impl`. ("conv"
-    # sampled 1.06-1.36x faster on the 2-core CPU: BENCHMARKS.md, "DP-Wavelet's convolutions
-    # at sampling time"; not measured on a GPU.)
-    inference_conv_impl: str | None = None
-    # how the trunk's attentions (DP-T or DP-Wavelet) form their scores and weighted sums at
-    # sampling time: "einsum" (batched matmuls over batch and heads) or "reduce" (broadcast
-    # products summed in float32 in the projections' layout, no transposes:
-    # `wpjax.nn.blocks.reduce_attention`). The same function and parameters, so the same
-    # actions up to float rounding. None: the trunk's own `attn_impl`. On an H100 "reduce"
-    # sampled 1.04-1.26x faster at batch 16 and 0.69-0.79x as fast over 16,384 envs
-    # (BENCHMARKS.md, GPU session 17): it pays for small batches only.
-    inference_attn_impl: str | None = None
+    sampling: SamplingOptions = SamplingOptions()
 
     def __post_init__(self) -> None:
-        if self.inference_gelu is not None:
-            gelu_is_tanh(self.inference_gelu)
-        if self.inference_conv_impl is not None and self.inference_conv_impl not in CONV_IMPLS:
-            raise ValueError(f"inference_conv_impl must be None or one of {CONV_IMPLS}, "
-                             f"got {self.inference_conv_impl!r}")
-        if self.inference_attn_impl is not None:
-            check_attn_impl(self.inference_attn_impl)
-        for option, field, trunks in _TRUNK_OVERRIDES:
-            if getattr(self, option) is not None and not hasattr(self.trunk, field):
+        if not isinstance(self.sampling, SamplingOptions):
+            raise TypeError(f"sampling must be a wpjax.sampling.SamplingOptions, got "
+                            f"{type(self.sampling).__name__}")
+        opts = self.sampling
+        for field, trunks in _TRUNK_OVERRIDES:
+            if getattr(opts, field) is not None and not hasattr(self.trunk, field):
                 article = "an" if field[0] in "aeiou" else "a"
-                raise ValueError(f"{option} needs a trunk config with {article} `{field}` field "
-                                 f"({trunks}), got {type(self.trunk).__name__}")
-        if self.inference_truncate and not truncation_is_exact(self.trunk):
+                raise ValueError(f"sampling.{field} needs a trunk config with {article} "
+                                 f"`{field}` field ({trunks}), got {type(self.trunk).__name__}")
+        if opts.truncate and not truncation_is_exact(self.trunk):
             got = type(self.trunk).__name__
             if isinstance(self.trunk, (TDiffConfig, DPWaveletConfig)):
                 off = [f for f in ("causal_attn", "causal") if not getattr(self.trunk, f, True)]
                 got += " with " + ", ".join(f"{f}=False" for f in off)
             raise ValueError(
-                "inference_truncate=True needs a causal DP-T or DP-Wavelet trunk (TDiffConfig "
+                "sampling.truncate=True needs a causal DP-T or DP-Wavelet trunk (TDiffConfig "
                 f"with causal_attn=True, DPWaveletConfig with causal_attn and causal), got {got}"
             )
-        if self.inference_cache_condition and not isinstance(self.trunk, TDiffConfig):
+        if opts.condition_cache and not isinstance(self.trunk, TDiffConfig):
             raise ValueError(
-                "inference_cache_condition=True needs a DP-T trunk (TDiffConfig), got "
+                "sampling.condition_cache=True needs a DP-T trunk (TDiffConfig), got "
                 f"{type(self.trunk).__name__}"
             )
-        if self.inference_dtype not in INFERENCE_DTYPES:
-            raise ValueError(
-                f"inference_dtype must be one of {INFERENCE_DTYPES}, got {self.inference_dtype!r}"
-            )
-        if self.inference_precision is not None:
-            names = [a.name for a in jax.lax.DotAlgorithmPreset]
-            if self.inference_precision not in names:
-                raise ValueError(
-                    f"inference_precision must be None or one of {names}, "
-                    f"got {self.inference_precision!r}"
-                )
-        if self.sampler not in ("ddpm", "ddim"):
-            raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {self.sampler!r}")
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
             raise ValueError("n_obs_steps and n_action_steps must be >= 1")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
@@ -194,10 +123,10 @@ class DiffusionConfig:
                 f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps}"
                 f" must be <= horizon = {self.horizon}"
             )
-        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+        if opts.denoising_steps > self.num_train_timesteps:
             raise ValueError(
-                f"num_inference_steps must be in [1, {self.num_train_timesteps}], "
-                f"got {self.num_inference_steps}"
+                f"sampling.denoising_steps must be in [1, num_train_timesteps="
+                f"{self.num_train_timesteps}], got {opts.denoising_steps}"
             )
         if not isinstance(self.trunk, TDiffConfig | DPWaveletConfig) and not hasattr(
             self.trunk, "make"
@@ -205,6 +134,13 @@ class DiffusionConfig:
             raise TypeError(
                 f"trunk must be TDiffConfig or DPWaveletConfig, got {type(self.trunk).__name__}"
             )
+
+    def with_sampling(self, options: SamplingOptions | None = None,
+                      **changes: Any) -> DiffusionConfig:
+        """A copy sampling with `options` (default: this config's), updated by `changes`
+        (SamplingOptions fields), e.g. `cfg.with_sampling(sampler="ddim", denoising_steps=10)`."""
+        base = self.sampling if options is None else options
+        return dataclasses.replace(self, sampling=dataclasses.replace(base, **changes))
 
 
 def truncation_is_exact(trunk: Any) -> bool:
@@ -218,23 +154,25 @@ def truncation_is_exact(trunk: Any) -> bool:
 
 
 def sampled_tokens(config: DiffusionConfig) -> int:
-    """How many of the `horizon` tokens `act` runs the network on (`inference_truncate`)."""
-    truncate = config.inference_truncate
+    """How many of the `horizon` tokens `act` runs the network on (`sampling.truncate`)."""
+    truncate = config.sampling.truncate
     if truncate is None:
         truncate = truncation_is_exact(config.trunk)
     return config.n_obs_steps - 1 + config.n_action_steps if truncate else config.horizon
 
 
 def caches_condition(config: DiffusionConfig) -> bool:
-    """Whether `act` encodes the observations' condition once per call (DP-T trunks)."""
-    cache = config.inference_cache_condition
+    """Whether `act` encodes the observations' condition once per call (DP-T trunks;
+    `sampling.condition_cache`)."""
+    cache = config.sampling.condition_cache
     return isinstance(config.trunk, TDiffConfig) if cache is None else cache
 
 
 def pusht() -> DiffusionConfig:
     """DP-T low-dim Push-T: horizon 16, 2 obs steps, 8 action steps, 100 DDPM steps."""
     return DiffusionConfig(trunk=TDiffConfig.pusht(), horizon=16, n_obs_steps=2,
-                           n_action_steps=8, num_train_timesteps=100, num_inference_steps=100)
+                           n_action_steps=8, num_train_timesteps=100,
+                           sampling=SamplingOptions(sampler="ddpm", denoising_steps=100))
 
 
 def pusht_wavelet() -> DiffusionConfig:
@@ -247,13 +185,13 @@ paper = pusht
 
 def quick() -> DiffusionConfig:
     """Tiny CPU preset (DP-T), DDIM with 10 steps."""
-    return DiffusionConfig(num_inference_steps=10, sampler="ddim")
+    return DiffusionConfig(sampling=SamplingOptions(sampler="ddim", denoising_steps=10))
 
 
 def quick_wavelet() -> DiffusionConfig:
     """Tiny CPU preset (DP-Wavelet)."""
     tr = DPWaveletConfig(horizon=8, n_layer=2, n_head=2, n_emb=16)
-    return DiffusionConfig(trunk=tr, num_inference_steps=10, sampler="ddim")
+    return DiffusionConfig(trunk=tr, sampling=SamplingOptions(sampler="ddim", denoising_steps=10))
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -330,10 +268,10 @@ def ddim_step(sched: Schedule, eps: jax.Array, t: jax.Array, prev_t: jax.Array, 
     return prev
 
 
-def inference_timesteps(num_train: int, num_inference: int) -> np.ndarray:
+def denoising_timesteps(num_train: int, denoising_steps: int) -> np.ndarray:
     """Descending timesteps (n,) as diffusers' set_timesteps (step ratio T // n, offset 0)."""
-    ratio = num_train // num_inference
-    return (np.arange(num_inference) * ratio)[::-1].astype(np.int32)
+    ratio = num_train // denoising_steps
+    return (np.arange(denoising_steps) * ratio)[::-1].astype(np.int32)
 
 
 def sample(
@@ -342,15 +280,16 @@ def sample(
     sched: Schedule,
     *,
     key: jax.Array,
-    num_inference_steps: int | None = None,
+    denoising_steps: int | None = None,
     sampler: str = "ddpm",
     clip: float | None = 1.0,
     eta: float = 0.0,
 ) -> jax.Array:
-    """Reverse diffusion from N(0, I) of `shape` with eps_fn(x, t scalar int) -> x0 `shape`."""
+    """Reverse diffusion from N(0, I) of `shape` with eps_fn(x, t scalar int) -> eps `shape`,
+    over `denoising_steps` steps (default: the schedule's num_train_timesteps)."""
     n_train = sched.num_train_timesteps
-    n = n_train if num_inference_steps is None else num_inference_steps
-    ts = inference_timesteps(n_train, n)
+    n = n_train if denoising_steps is None else denoising_steps
+    ts = denoising_timesteps(n_train, n)
     ratio = n_train // n
     k0, kloop = jax.random.split(key)
     x = jax.random.normal(k0, shape)
@@ -381,16 +320,12 @@ def make_policy(config: DiffusionConfig) -> Policy:
     cache = caches_condition(config)
     sched = make_schedule(config.num_train_timesteps)
     clip = config.clip_sample_range if config.clip_sample else None
-
-    def precision() -> contextlib.AbstractContextManager:
-        if config.inference_precision is None:
-            return contextlib.nullcontext()
-        return jax.default_matmul_precision(config.inference_precision)
+    opts = config.sampling
 
     def trunk_for(obs_dim: int, a_dim: int, sampling: bool = False):
         cfg = config.trunk
-        overrides = {field: getattr(config, option) for option, field, _ in _TRUNK_OVERRIDES
-                     if getattr(config, option) is not None}
+        overrides = {field: getattr(opts, field) for field, _ in _TRUNK_OVERRIDES
+                     if getattr(opts, field) is not None}
         if sampling and overrides:
             cfg = dataclasses.replace(cfg, **overrides)
         return build_trunk(cfg, action_dim=a_dim, obs_dim=obs_dim, horizon=h, n_obs_steps=to)
@@ -433,31 +368,29 @@ def make_policy(config: DiffusionConfig) -> Policy:
         cond = aux_p["obs_norm"].normalize(obs_history)[None]
         trunk = trunk_for(cond.shape[-1], a_dim, sampling=True)
         net = params["net"]
-        if config.inference_dtype is not None:
-            dt = jnp.dtype(config.inference_dtype)
+        if opts.dtype != "float32":  # float32 params and inputs need no cast
+            dt = jnp.dtype(opts.dtype)
             net = jax.tree.map(lambda p: p.astype(dt) if jnp.issubdtype(p.dtype, jnp.floating)
                                else p, net)
             cond = cond.astype(dt)
 
         cond_kv = None
         if cache:  # the observations' keys and values, once for all denoising steps
-            with precision():
-                cond_kv = trunk.apply(net, cond, method=type(trunk).condition_key_values)
+            cond_kv = trunk.apply(net, cond, method=type(trunk).condition_key_values)
 
         def eps_fn(x, t):
-            with precision():
-                x_in, t_in = x[:, :keep].astype(cond.dtype), jnp.full((1,), t)
-                if cache:
-                    eps = trunk.apply(net, x_in, t_in, None, cond_kv=cond_kv)[0]
-                else:
-                    eps = trunk.apply(net, x_in, t_in, cond, deterministic=True)[0]
+            x_in, t_in = x[:, :keep].astype(cond.dtype), jnp.full((1,), t)
+            if cache:
+                eps = trunk.apply(net, x_in, t_in, None, cond_kv=cond_kv)[0]
+            else:
+                eps = trunk.apply(net, x_in, t_in, cond, deterministic=True)[0]
             # tokens after `keep` are never executed and influence no earlier one: their
             # epsilon is left at 0 (their values are discarded)
             return jnp.pad(eps.astype(x.dtype), ((0, 0), (0, h - keep), (0, 0)))
 
         x = sample(eps_fn, (1, h, a_dim), sched, key=key,
-                   num_inference_steps=config.num_inference_steps, sampler=config.sampler,
-                   clip=clip, eta=config.ddim_eta)
+                   denoising_steps=opts.denoising_steps, sampler=opts.sampler, clip=clip,
+                   eta=opts.ddim_eta)
         actions = aux_p["action_norm"].unnormalize(x[0])
         return actions[to - 1: to - 1 + na]
 
