@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments import bundle as B
+from experiments import cli
 from wpjax import stats
 
 OPENING = """\
@@ -141,8 +142,8 @@ def render(results_dir: str | os.PathLike, out: str | os.PathLike) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.report",
+    p = cli.ArgumentParser(
+        prog="python -m experiments.report", epilog=cli.EPILOG,
         description="Write RESULTS.md from the result bundles (results/<table_id>/, written by "
                     "experiments.bundle.write_bundle): what was run, with which command, "
                     "commit, device and date, the tables, the decisions on the paper's claims "

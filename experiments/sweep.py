@@ -538,7 +538,7 @@ def sweep_table(rows: Sequence[Mapping[str, Any]], spec: SweepSpec,
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """CLI entry point (see module docstring)."""
-    ap = argparse.ArgumentParser(
+    ap = cli.ArgumentParser(
         prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
         parents=[cli.parent_parser(default_n_envs=64)],
         formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -12,9 +12,10 @@ from experiments import cli
 from experiments.bench import eval as bench_eval
 from experiments.bench import harness, profile_eval
 from experiments.bench import original_env as bench_pusht_original
+from experiments.bench import policy as bench_policy
+from wpjax import sampling
 from wpjax.algos import diffusion
-from wpjax.lifting import CONV_IMPLS
-from wpjax.nn.blocks import ATTN_IMPLS
+from wpjax.sampling import SamplingOptions
 
 
 def test_with_conv_impl_touches_only_wavelet_trunks():
@@ -26,58 +27,45 @@ def test_with_conv_impl_touches_only_wavelet_trunks():
     assert cfg == dataclasses.replace(diffusion.quick_wavelet(), trunk=cfg.trunk)
 
 
-def test_bench_eval_precision_reaches_the_policy():
-    assert bench_eval.parser().parse_args([]).precision is None
-    args = bench_eval.parser().parse_args(["--precision", "BF16_BF16_F32"])
-    policy, _ = harness.dp_policy(True, "ddim", 10, params={}, precision=args.precision)
-    assert policy.config.inference_precision == "BF16_BF16_F32"
-    with pytest.raises(ValueError, match="inference_precision"):
-        harness.dp_policy(True, "ddim", 10, params={}, precision="fast")
+SAMPLING_TOOLS = (bench_eval, profile_eval, bench_pusht_original, bench_policy)
 
 
-def test_numerics_flags_reach_the_policy():
-    assert bench_eval.parser().parse_args([]).dtype is None
-    for parser, flag in ((bench_eval.parser(), "--dtype"), (profile_eval.parser(), "--dtype"),
-                         (bench_pusht_original.parser(), "--dp-dtype")):
-        args = parser.parse_args([flag, "bfloat16"])
-        action = next(a for a in parser._actions if a.dest == "dtype")
-        assert sorted(action.choices) == sorted(d for d in diffusion.INFERENCE_DTYPES if d)
-        policy, _ = harness.dp_policy(True, "ddim", 10, params={}, dtype=args.dtype)
-        assert policy.config.inference_dtype == "bfloat16"
-    assert cli.numerics_label(None, None) == "matmuls default, float32"
-    assert cli.numerics_label("BF16_BF16_F32", "bfloat16") == "matmuls BF16_BF16_F32, bfloat16"
-    for parser, flag in ((bench_eval.parser(), "--gelu"), (profile_eval.parser(), "--gelu"),
-                         (bench_pusht_original.parser(), "--dp-gelu")):
-        args = parser.parse_args([flag, "tanh"])
-        policy, _ = harness.dp_policy(True, "ddim", 10, params={}, gelu=args.gelu)
-        assert policy.config.inference_gelu == "tanh"
-        assert parser.parse_args([]).gelu is None
-    assert cli.numerics_label(None, "bfloat16", "tanh") == "matmuls default, bfloat16, tanh GELU"
-    for parser, flag in ((bench_eval.parser(), "--conv-impl"),
-                         (profile_eval.parser(), "--conv-impl"),
-                         (bench_pusht_original.parser(), "--dp-conv-impl")):
-        args = parser.parse_args([flag, "conv"])
-        action = next(a for a in parser._actions if a.dest == "conv_impl")
-        assert sorted(action.choices) == sorted(CONV_IMPLS)
-        policy, _ = harness.dp_policy(True, "ddim", 10, params={}, trunk="dp-wavelet",
-                                         conv_impl=args.conv_impl)
-        assert policy.config.inference_conv_impl == "conv"
-        assert parser.parse_args([]).conv_impl is None
-    assert (cli.numerics_label(None, "bfloat16", conv_impl="conv")
-            == "matmuls default, bfloat16, conv-form convolutions")
-    for parser, flag in ((bench_eval.parser(), "--attn-impl"),
-                         (profile_eval.parser(), "--attn-impl"),
-                         (bench_pusht_original.parser(), "--dp-attn-impl")):
-        args = parser.parse_args([flag, "reduce"])
-        action = next(a for a in parser._actions if a.dest == "attn_impl")
-        assert sorted(action.choices) == sorted(ATTN_IMPLS)
-        for trunk in ("dp-t", "dp-wavelet"):
-            policy, _ = harness.dp_policy(True, "ddim", 10, params={}, trunk=trunk,
-                                             **cli.sampling_numerics(args))
-            assert policy.config.inference_attn_impl == "reduce"
-        assert parser.parse_args([]).attn_impl is None
-    assert (cli.numerics_label(None, "bfloat16", attn_impl="reduce")
-            == "matmuls default, bfloat16, reduce-form attention")
+@pytest.mark.parametrize("tool", SAMPLING_TOOLS, ids=lambda m: m.__name__.split(".")[-1])
+def test_sampling_flags_reach_the_policy_under_their_field_names(tool):
+    """Every benchmark tool that samples a diffusion policy takes the SamplingOptions fields
+    under the same flags, and they reach the policy's config; left out, the defaults stay."""
+    parser = tool.parser()
+    assert cli.sampling_changes(parser.parse_args([])) == {}
+    args = parser.parse_args(["--dtype", "bfloat16", "--gelu", "tanh", "--no-truncate",
+                              "--no-condition-cache", "--samplers", "ddim-3"])
+    assert cli.sampling_changes(args) == {"dtype": "bfloat16", "gelu": "tanh",
+                                          "truncate": False, "condition_cache": False}
+    assert args.samplers == [("ddim", 3)]
+    options = cli.sampling_options(args, sampler="ddim", denoising_steps=3)
+    policy, _ = harness.dp_policy("quick", options, params={})
+    assert policy.config.sampling == SamplingOptions(
+        sampler="ddim", denoising_steps=3, dtype="bfloat16", gelu="tanh", truncate=False,
+        condition_cache=False)
+    assert harness.sampling_text(harness.sampling_record(options)) == (
+        "bfloat16, tanh-gelu, all-tokens, condition-every-step")
+    for flag, choices in (("--dtype", sampling.DTYPES), ("--gelu", sampling.GELUS),
+                          ("--attn-impl", sampling.ATTN_IMPLS)):
+        action = next(a for a in parser._actions if flag in a.option_strings)
+        assert tuple(action.choices) == choices
+    for gone in ("--precision", "--conv-impl", "--full-horizon", "--dp-dtype", "--quick"):
+        with pytest.raises(SystemExit):
+            parser.parse_args([gone, "x"] if gone != "--full-horizon" else [gone])
+
+
+def test_sampling_flags_that_conflict_are_one_usage_error():
+    args = bench_eval.parser().parse_args(["--ddim-eta", "0.5"])
+    assert cli.sampling_options(args, sampler="ddim", denoising_steps=2).ddim_eta == 0.5
+    with pytest.raises(cli.UsageError, match=r"^--ddim-eta 0.5: ddim_eta=0.5 applies to "
+                                             r"sampler='ddim' only"):
+        cli.sampling_options(args, sampler="ddpm", denoising_steps=2)
+    wavelet = cli.sampling_options(bench_eval.parser().parse_args(["--condition-cache"]))
+    with pytest.raises(ValueError, match="condition_cache=True needs a DP-T"):
+        harness.dp_policy("quick", wavelet, params={}, trunk="dp-wavelet")
 
 
 def test_bench_eval_trunk_picks_the_policy_in_the_loop():
@@ -86,13 +74,16 @@ def test_bench_eval_trunk_picks_the_policy_in_the_loop():
     assert bench_eval.parser().parse_args([]).trunk == "dp-t"
     flag = next(a for a in bench_eval.parser()._actions if a.dest == "trunk")
     assert sorted(flag.choices) == sorted(harness.DP_TRUNKS)  # the flag offers every trunk
-    pol, params = harness.dp_policy(True, "ddim", 10, trunk="dp-wavelet")
+    ddim = SamplingOptions(sampler="ddim", denoising_steps=10)
+    pol, params = harness.dp_policy("quick", ddim, trunk="dp-wavelet")
     assert isinstance(pol.config.trunk, DPWaveletConfig)
-    assert harness.dp_label("dp-wavelet", True, params).startswith("DP-Wavelet quick (")
-    pol, params = harness.dp_policy(True, "ddpm", 100)
-    assert isinstance(pol.config.trunk, TDiffConfig) and pol.config.sampler == "ddpm"
+    assert harness.dp_label("dp-wavelet", "quick", params).startswith("DP-Wavelet quick (")
+    pol, params = harness.dp_policy("quick", SamplingOptions(sampler="ddpm"))
+    assert isinstance(pol.config.trunk, TDiffConfig) and pol.config.sampling.sampler == "ddpm"
     with pytest.raises(ValueError, match="trunk"):
-        harness.dp_policy(True, "ddim", 10, params={}, trunk="bet")
+        harness.dp_policy("quick", ddim, params={}, trunk="bet")
+    with pytest.raises(ValueError, match="preset must be one of"):
+        harness.dp_policy("tiny", ddim, params={})
 
 
 def test_time_calls_times_repeats_after_a_checked_first_call():

@@ -46,7 +46,7 @@ def test_bench_torch_imports_without_torch() -> None:
     assert r.returncode == 0, r.stderr
     assert "--also-wpjax" in r.stdout
     r = _run("-c", "import sys; sys.modules['torch'] = None\n"
-                   "import experiments.bench.official as b; b.main(['--quick'])")
+                   "import experiments.bench.official as b; b.main(['--preset', 'quick'])")
     assert r.returncode != 0 and "PyTorch is not importable" in r.stderr
 
 
@@ -87,8 +87,9 @@ def test_ddpm_standin_matches_wpjax_schedule() -> None:
 @pytest.mark.skipif(not HAS_OFFICIAL, reason=".official/ (git-ignored official code) not "
                     "present; see docs/performance.md")
 def test_bench_torch_tiny_run(tmp_path: Path) -> None:
-    r = _run("-m", "experiments.bench.official", "--quick", "--device", "cpu", "--impls", "eager",
-             "--steps", "2", "--warmup", "1", "--threads", "1", "--out", str(tmp_path))
+    r = _run("-m", "experiments.bench.official", "--preset", "quick", "--device", "cpu",
+             "--impls", "eager", "--timed-steps", "2", "--warmup", "1", "--threads", "1",
+             "--out", str(tmp_path))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads((tmp_path / "bench_torch.json").read_text())
     names = {row["name"] for row in res["rows"]}
@@ -125,8 +126,8 @@ def test_bench_pusht_original_tiny_run(tmp_path: Path) -> None:
 @pytest.mark.skipif(not HAS_PUSHT, reason="gym-pusht not installed (optional: pip install "
                     "gym-pusht)")
 def test_bench_pusht_original_with_dp_policy_in_the_loop(tmp_path: Path) -> None:
-    r = _run("-m", "experiments.bench.original_env", "--policies", "--dp-samplers", "ddim-2",
-             "--dp-envs", "2", "--dp-steps", "8", "--dp-quick", "--out", str(tmp_path))
+    r = _run("-m", "experiments.bench.original_env", "--policies", "--samplers", "ddim-2",
+             "--dp-envs", "2", "--dp-env-steps", "8", "--preset", "quick", "--out", str(tmp_path))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     (row,) = json.loads((tmp_path / "bench_pusht_original.json").read_text())["rows"]
     assert row["policy"] == "DP-T quick ddim-2" and row["processes"] == 2

@@ -69,7 +69,7 @@ def test_breakdown_sums_and_scales() -> None:
 def test_profile_eval_tiny_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A real traced rollout on CPU: both parts found, the layers and MJX's solve named."""
     monkeypatch.delenv("XLA_FLAGS", raising=False)  # run() sets it; restored afterwards
-    pe.main(["--quick", "--n-envs", "8", "--steps", "8", "--out", str(tmp_path)])
+    pe.main(["--preset", "quick", "--n-envs", "8", "--env-steps", "8", "--out", str(tmp_path)])
     row = json.loads((tmp_path / "profile_eval.json").read_text())["result"]["rows"][0]
     assert row["n_envs"] == 8 and row["sampler"] == "ddim-10"
     assert row["by_part"]["policy"] > 0 and row["by_part"]["env"] > 0

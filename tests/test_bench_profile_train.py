@@ -53,7 +53,7 @@ def test_without_command_buffers_replaces_the_flag() -> None:
 def test_profile_tiny_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A real traced chunk on CPU: kernel time is found, mostly mapped to modules, saved."""
     monkeypatch.delenv("XLA_FLAGS", raising=False)  # main() sets it; restored afterwards
-    pt.main(["--quick", "--chunk", "1", "--only", "MinGPT", "--out", str(tmp_path)])
+    pt.main(["--preset", "quick", "--chunk", "1", "--trunks", "MinGPT", "--out", str(tmp_path)])
     row = json.loads((tmp_path / "profile_train.json").read_text())["result"]["rows"][0]
     assert row["name"] == "MinGPT" and row["kernels_per_step"] > 10
     assert row["kernel_ms_per_step"] > 0

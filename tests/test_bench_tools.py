@@ -91,7 +91,7 @@ def test_train_table_reports_ratio_to_baseline():
 
 def test_bench_train_compile_only_compiles_without_running():
     out = bench_train.run(bench_train.parser().parse_args(
-        ["--quick", "--only", "MinGPT", "--compile-only", "--chunk", "1"]))
+        ["--preset", "quick", "--trunks", "MinGPT", "--compile-only", "--chunk", "1"]))
     (row,) = out["rows"]
     assert row["compile_s"] > 0 and row["ms_per_step"] != row["ms_per_step"]  # NaN: not run
 
@@ -105,7 +105,7 @@ def test_bench_eval_max_contacts_flag():
 
 
 def test_bench_policy_times_each_attention_form_at_each_batch(tmp_path):
-    res = bench_policy.main(["--quick", "--batch", "1", "3", "--samplers", "ddim-2",
+    res = bench_policy.main(["--preset", "quick", "--batch", "1", "3", "--samplers", "ddim-2",
                              "--repeats", "2", "--dtype", "bfloat16", "--out", str(tmp_path)])
     rows = res["rows"]
     assert [(r["attn_impl"], r["batch"]) for r in rows] == [
@@ -117,12 +117,12 @@ def test_bench_policy_times_each_attention_form_at_each_batch(tmp_path):
     # each form's speed is relative to the first form's at the same batch
     assert rows[0]["vs_first"] == rows[1]["vs_first"] == 1.0
     assert rows[2]["vs_first"] == pytest.approx(rows[0]["median_s"] / rows[2]["median_s"])
-    assert res["dtype"] == "bfloat16" and "attn_impl" not in res
+    assert res["sampling"]["dtype"] == "bfloat16" and res["sampling"]["attn_impl"] is None
     assert res["attn_impls"] == ["einsum", "reduce"]
     saved = json.loads((tmp_path / "bench_policy.json").read_text())["result"]
     assert saved["rows"] == rows
     md = (tmp_path / "bench_policy.md").read_text()
-    assert "| ddim-2 | reduce | 3 |" in md and "matmuls default, bfloat16" in md
+    assert "| ddim-2 | reduce | 3 |" in md and "(bfloat16), median of" in md
     assert "vs einsum" in md
     # one form only, given as the usual single flag value
     args = bench_policy.parser().parse_args(["--attn-impl", "reduce"])
@@ -133,7 +133,8 @@ def test_bench_policy_times_each_attention_form_at_each_batch(tmp_path):
 
 def test_bench_policy_screens_xla_option_sets_in_one_process(tmp_path):
     opts = ["default", "xla_backend_optimization_level=1", "xla_no_such_option=true"]
-    res = bench_policy.main(["--quick", "--batch", "2", "--samplers", "ddim-2", "--repeats", "2",
+    res = bench_policy.main(["--preset", "quick", "--batch", "2", "--samplers", "ddim-2",
+                             "--repeats", "2",
                              "--rounds", "2", "--attn-impl", "einsum", "--xla-options", *opts,
                              "--out", str(tmp_path)])
     rows = res["rows"]
@@ -154,7 +155,8 @@ def test_bench_policy_screens_xla_option_sets_in_one_process(tmp_path):
     with pytest.raises(SystemExit):
         bench_policy.parser().parse_args(["--xla-options", "novalue"])
     with pytest.raises(RuntimeError, match="every XLA option set failed.*xla_no_such"):
-        bench_policy.main(["--quick", "--batch", "2", "--samplers", "ddim-2", "--repeats", "1",
+        bench_policy.main(["--preset", "quick", "--batch", "2", "--samplers", "ddim-2",
+                           "--repeats", "1",
                            "--attn-impl", "einsum", "--xla-options", "xla_no_such_option=1"])
 
 

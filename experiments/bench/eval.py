@@ -1,7 +1,7 @@
 """Push-T evaluation throughput: MJX env steps/s with and without a diffusion policy in the loop.
 
     python -m experiments.bench.eval                              # 1024 / 4096 / 16384 envs
-    python -m experiments.bench.eval --n-envs 64 256 --quick      # small CPU check
+    python -m experiments.bench.eval --n-envs 64 256 --preset quick   # small CPU check
 
 For each number of parallel envs: env steps/s of the bare env (vmapped `step` under
 `lax.scan`), and of the full evaluation program (`wpjax.evaluate`, policy called every
@@ -9,18 +9,16 @@ For each number of parallel envs: env steps/s of the bare env (vmapped `step` un
 and DDPM-100 (`--trunk dp-wavelet`: the paper's DP-Wavelet instead). Throughput does not
 depend on the weights, so the policy is freshly initialised (on a few synthetic episodes for
 its normaliser). Times are the best of `--repeats` runs of
-`--steps` control steps after compilation; episodes/s = env steps/s / 300 (Push-T's episode).
-`--max-contacts all` times the env with all 34 contact rows in its solve (the default keeps
-the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md). `--precision BF16_BF16_F32` runs
-the policy's matmuls with bf16 inputs (`DiffusionConfig.inference_precision`); `--dtype
-bfloat16` runs the whole network in bf16 at sampling time (`DiffusionConfig.inference_dtype`).
-DP-T and DP-Wavelet run their network on the 9 tokens the executed actions depend on (of 16;
-`DiffusionConfig.inference_truncate`); `--full-horizon` denoises all 16, as DP. DP-T encodes
-the observations' part of its condition memory once per policy call
-(`DiffusionConfig.inference_cache_condition`); `--no-condition-cache` re-encodes it at every
-denoising step, as the trained network's call does. `--conv-impl conv` runs DP-Wavelet's
-convolutions as `lax.conv_general_dilated` at sampling time (`inference_conv_impl`; default:
-its matmul form, the train step's).
+`--env-steps` control steps after compilation; episodes/s = env steps/s / 300 (Push-T's
+episode). `--max-contacts all` times the env with all 34 contact rows in its solve (the
+default keeps the 16 deepest, `envs.pusht.MAX_CONTACTS`; docs/pusht.md).
+The sampling flags set the policy's `wpjax.sampling.SamplingOptions` under their own names:
+`--dtype bfloat16` runs the whole network in bf16 while sampling, `--gelu tanh` its GELU's
+tanh form; DP-T and DP-Wavelet run their network on the 9 tokens the executed actions depend
+on (of 16; `--no-truncate` denoises all 16, as DP); DP-T encodes the observations' part of its
+condition memory once per policy call (`--no-condition-cache` re-encodes it at every
+denoising step, as the trained network's call does); `--attn-impl reduce` picks the other
+form of the attentions.
 On a GPU the env lowers MJX's 5x5 factorisations and solves as fused arithmetic instead of
 cuSOLVER / cuBLAS calls (`PushT(unrolled_linalg=None)`, `wpjax.linalg`); `--library-linalg`
 keeps the library calls, `--unrolled-linalg` lowers them so on a CPU as well.
@@ -40,12 +38,17 @@ from experiments.bench.harness import (
     dp_label,
     dp_policy,
     rollout_throughput,
+    sampling_record,
+    sampling_text,
 )
 from experiments.cli import (
-    numerics_flags,
-    numerics_label_of,
-    sampler_arg,
-    sampling_numerics,
+    EPILOG,
+    ArgumentParser,
+    add_sampling_flags,
+    bench_preset_flag,
+    positive_int,
+    retired_flags,
+    sampling_options,
     trunk_flag,
 )
 from wpjax import linalg as wlinalg
@@ -57,15 +60,15 @@ def run(args: argparse.Namespace) -> dict:
     rows = []
     params = None
     for sampler, steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, steps, params, trunk=args.trunk,
-                                   **sampling_numerics(args))
+        options = sampling_options(args, sampler=sampler, denoising_steps=steps)
+        policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue
             # the bare env does not depend on the sampler: time it once per n_envs
             first = not any(row["n_envs"] == n for row in rows)
             r = rollout_throughput(env, policy, params, n_envs=n,
-                                   key=jax.random.PRNGKey(1), n_steps=args.steps,
+                                   key=jax.random.PRNGKey(1), n_steps=args.env_steps,
                                    repeats=args.repeats, env_only=first)
             if not first:
                 r["env_steps_per_s"] = next(row["env_steps_per_s"] for row in rows
@@ -78,8 +81,8 @@ def run(args: argparse.Namespace) -> dict:
                   f"steps/s   with policy {r['env_steps_per_s_with_policy']:10.0f} steps/s "
                   f"({row['episodes_per_s_with_policy']:.1f} episodes/s)", flush=True)
     return {"device": device_label(),
-            "policy": dp_label(args.trunk, args.quick, params),
-            "max_contacts": args.max_contacts, **sampling_numerics(args),
+            "policy": dp_label(args.trunk, args.preset, params),
+            "max_contacts": args.max_contacts, "sampling": sampling_record(options),
             # what is in place, not what was asked (an unknown JAX keeps the library calls)
             "linalg": "unrolled" if wlinalg.in_force() else "library", "rows": rows}
 
@@ -87,7 +90,7 @@ def run(args: argparse.Namespace) -> dict:
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows."""
     contacts = result.get("max_contacts") or "all"
-    numerics = numerics_label_of(result)
+    numerics = sampling_text(result["sampling"])
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics}), "
              f"contact rows {contacts}, env linalg {result.get('linalg', 'library')}", "",
              "| envs | sampler | env steps/s (env only) | env steps/s (with policy) |"
@@ -100,20 +103,21 @@ def to_markdown(result: dict) -> str:
 
 
 def _max_contacts(text: str) -> int | None:
-    return None if text == "all" else int(text)
+    return None if text == "all" else positive_int(text)
 
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--n-envs", type=int, nargs="+", default=[1024, 4096, 16384], dest="n_envs",
-                   help="parallel env counts (default 1024 4096 16384)")
-    p.add_argument("--samplers", type=sampler_arg, nargs="+",
-                   default=[("ddim", 10), ("ddpm", 100)], help="e.g. ddim-10 ddpm-100")
-    p.add_argument("--max-envs-ddpm", type=int, default=4096, dest="max_envs_ddpm",
+    p = ArgumentParser(prog="python -m experiments.bench.eval", description=__doc__,
+                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n-envs", type=positive_int, nargs="+", default=[1024, 4096, 16384],
+                   dest="n_envs", help="parallel env counts, each timed (default 1024 4096 16384)")
+    p.add_argument("--max-envs-ddpm", type=positive_int, default=4096, dest="max_envs_ddpm",
                    help="skip DDPM (>10 steps) above this many envs (default 4096)")
-    p.add_argument("--steps", type=int, default=100, help="control steps per timed run")
-    p.add_argument("--repeats", type=int, default=2, help="timed runs (best is kept)")
+    p.add_argument("--env-steps", type=positive_int, default=100, dest="env_steps",
+                   help="control steps per timed run (default 100)")
+    p.add_argument("--repeats", type=positive_int, default=2,
+                   help="timed runs (best is kept; default 2)")
     p.add_argument("--max-contacts", type=_max_contacts, default=P.MAX_CONTACTS,
                    dest="max_contacts",
                    help=f"contact rows kept in the env's solve, or 'all' (default "
@@ -127,9 +131,10 @@ def parser() -> argparse.ArgumentParser:
     linalg.add_argument("--library-linalg", action="store_const", const=False,
                         dest="unrolled_linalg",
                         help="keep JAX's LAPACK / cuSOLVER calls for them on every backend")
-    p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
-    trunk_flag(p, "--trunk")
-    numerics_flags(p)
+    bench_preset_flag(p, "policy")
+    trunk_flag(p)
+    add_sampling_flags(p, samplers=["ddim-10", "ddpm-100"], retired_prefix="--")
+    retired_flags(p, {"--quick": "now --preset quick", "--steps": "now --env-steps"})
     p.add_argument("--out", type=Path, default=None, help="folder for bench_eval.{md,json}")
     return p
 

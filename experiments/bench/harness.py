@@ -3,10 +3,11 @@
 - Timing: `timed` (one call, its work waited for) and `time_calls` (a first call, which
   compiles, then the median and min of repeated calls). Every tool's figures come from them.
 - Train-step cases: `train_cases` / `selected_train_cases` (the BeT kitchen and DP Push-T
-  trunks at paper or quick size), `synthetic_dataset`, `with_conv_impl`, `time_train_case`,
-  and the engine's own jitted program lowered or compiled for a given state
-  (`lower_train_chunks`, `compile_train_chunks`).
-- Evaluation: the diffusion policy in the loop (`DP_TRUNKS`, `dp_policy`, `dp_label`) and
+  trunks at the `--preset`'s size, paper or quick), `synthetic_dataset`, `with_conv_impl`,
+  `time_train_case`, and the engine's own jitted program lowered or compiled for a given
+  state (`lower_train_chunks`, `compile_train_chunks`).
+- Evaluation: the diffusion policy in the loop (`DP_TRUNKS`, `dp_policy`, `dp_label`), the
+  sampling options a table records (`sampling_record`, `sampling_text`) and
   `rollout_throughput` (MJX env steps/s with and without it).
 - Reporting: `device_label`, `report_benchmark`, `benchmark_main`.
 """
@@ -26,11 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.cli import user_errors_exit
 from experiments.rundir import run_info, save_json
 from wpjax import data as wdata
 from wpjax.algos import bet, diffusion
 from wpjax.algos.base import Policy
 from wpjax.evaluate import make_rollout
+from wpjax.sampling import SamplingOptions
 from wpjax.train import TrainConfig, Trainer, TrainState, make_train
 from wpjax.trees import param_count
 from wpjax.xla import env_jit
@@ -80,10 +83,21 @@ def synthetic_dataset(obs_dim: int, action_dim: int, *, episodes: int = 20, leng
     )
 
 
-def train_cases(quick: bool) -> list[tuple[str, str, Any, TrainConfig, int, int]]:
+PRESETS = ("paper", "quick")  # the benchmark tools' --preset (experiments.cli)
+
+
+def _check_preset(preset: str) -> bool:
+    """True for "quick" (tiny sizes), False for "paper"; else a ValueError."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+    return preset == "quick"
+
+
+def train_cases(preset: str) -> list[tuple[str, str, Any, TrainConfig, int, int]]:
     """(group, name, policy config, train config, obs_dim, action_dim) of each train-step case:
-    MinGPT and WaveletNet (BeT kitchen), DP-T and DP-Wavelet (DP Push-T); `quick`: tiny sizes."""
-    if quick:
+    MinGPT and WaveletNet (BeT kitchen), DP-T and DP-Wavelet (DP Push-T) at the paper's sizes
+    (`preset="paper"`) or tiny ones ("quick")."""
+    if _check_preset(preset):
         bet_cfgs = [("MinGPT", bet.quick()), ("WaveletNet", bet.quick_wavelet())]
         dp_cfgs = [("DP-T", diffusion.quick()), ("DP-Wavelet", diffusion.quick_wavelet())]
         bet_train = dataclasses.replace(TrainConfig.quick(), batch_size=8)
@@ -93,17 +107,17 @@ def train_cases(quick: bool) -> list[tuple[str, str, Any, TrainConfig, int, int]
         dp_cfgs = [("DP-T", diffusion.pusht()), ("DP-Wavelet", diffusion.pusht_wavelet())]
         bet_train = TrainConfig.bet_kitchen()
         dp_train = TrainConfig.dp_pusht()
-    out = [("BeT kitchen", n, c, bet_train, 30, 9) for n, c in bet_cfgs]
+    out = [("BeT kitchen", n, c, bet_train, 30, 9) for n, c in bet_cfgs]  # names: cli.TRAIN_TRUNKS
     out += [("DP Push-T", n, c, dp_train, 20, 2) for n, c in dp_cfgs]
     return out
 
 
-def selected_train_cases(quick: bool, only: Sequence[str] | None = None) -> Iterator[tuple]:
-    """`train_cases(quick)` restricted to the trunk names in `only` (all when None), each with
-    the policy factory of its group: (group, name, policy config, train config, obs_dim,
+def selected_train_cases(preset: str, trunks: Sequence[str] | None = None) -> Iterator[tuple]:
+    """`train_cases(preset)` restricted to the trunk names in `trunks` (all when None), each
+    with the policy factory of its group: (group, name, policy config, train config, obs_dim,
     action_dim, make_policy)."""
-    for group, name, pcfg, tcfg, od, ad in train_cases(quick):
-        if only and name not in only:
+    for group, name, pcfg, tcfg, od, ad in train_cases(preset):
+        if trunks and name not in trunks:
             continue
         make = bet.make_policy if group.startswith("BeT") else diffusion.make_policy
         yield group, name, pcfg, tcfg, od, ad, make
@@ -185,24 +199,10 @@ DP_TRUNKS = {
 }
 
 
-def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
-              precision: str | None = None, trunk: str = "dp-t",
-              dtype: str | None = None, gelu: str | None = None,
-              full_horizon: bool = False,
-              condition_cache: bool = True,
-              conv_impl: str | None = None,
-              attn_impl: str | None = None) -> tuple[Policy, dict]:
-    """A diffusion policy (DP-T or DP-Wavelet, the paper's Push-T size or the quick one)
-    sampling with `sampler`-`steps`, and its params.
-
-    `precision`, `dtype`, `gelu`: the network's matmul algorithm, compute dtype and GELU form
-    at sampling time (`DiffusionConfig.inference_precision`, `inference_dtype`,
-    `inference_gelu`; None: JAX's default, float32, the trained GELU). `full_horizon`
-    denoises every token (`inference_truncate=False`); by default a causal trunk runs on the
-    tokens the executed actions depend on. `condition_cache=False` encodes DP-T's whole
-    condition memory at every denoising step (`inference_cache_condition=False`). `conv_impl`:
-    the form of DP-Wavelet's convolutions at sampling time (`inference_conv_impl`).
-    `attn_impl`: the form of the network's attentions at sampling time (`inference_attn_impl`).
+def dp_policy(preset: str, options: SamplingOptions, params: dict | None = None,
+              trunk: str = "dp-t") -> tuple[Policy, dict]:
+    """A diffusion policy (DP-T or DP-Wavelet, at the paper's Push-T size for
+    `preset="paper"`, the quick one for "quick") sampling with `options`, and its params.
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
@@ -211,26 +211,34 @@ def dp_policy(quick: bool, sampler: str, steps: int, params: dict | None = None,
     if trunk not in DP_TRUNKS:
         raise ValueError(f"trunk must be one of {sorted(DP_TRUNKS)}, got {trunk!r}")
     _, quick_cfg, paper_cfg = DP_TRUNKS[trunk]
-    base = quick_cfg() if quick else paper_cfg()
-    cfg = dataclasses.replace(base, sampler=sampler, num_inference_steps=steps,
-                              inference_precision=precision, inference_dtype=dtype,
-                              inference_gelu=gelu,
-                              inference_truncate=False if full_horizon else None,
-                              inference_cache_condition=None if condition_cache else False,
-                              inference_conv_impl=conv_impl,
-                              inference_attn_impl=attn_impl)
-    policy = diffusion.make_policy(cfg)
+    base = quick_cfg() if _check_preset(preset) else paper_cfg()
+    policy = diffusion.make_policy(base.with_sampling(options))
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
         params = policy.init(jax.random.PRNGKey(0), ds)
     return policy, params
 
 
-def dp_label(trunk: str, quick: bool, params: dict) -> str:
+def dp_label(trunk: str, preset: str, params: dict) -> str:
     """'DP-T paper (9.0M)'-style name of `dp_policy`'s network (parameter count from params)."""
     n = param_count(params["net"])
     size = f"{n / 1e6:.1f}M" if n >= 100_000 else f"{n / 1e3:.1f}k"
-    return f"{DP_TRUNKS[trunk][0]} {'quick' if quick else 'paper'} ({size})"
+    return f"{DP_TRUNKS[trunk][0]} {preset} ({size})"
+
+
+def sampling_record(options: SamplingOptions) -> dict[str, Any]:
+    """`options` without the sampler and its steps (a table's rows give those), as a
+    benchmark's JSON records them; `sampling_text` reads it back."""
+    out = dataclasses.asdict(options)
+    del out["sampler"], out["denoising_steps"]
+    return out
+
+
+def sampling_text(record: dict[str, Any]) -> str:
+    """'float32' or 'bfloat16, tanh-gelu, ...' of a `sampling_record`: the network's dtype and
+    the other options that differ from the defaults, for a table's header."""
+    opts = SamplingOptions(**record)
+    return ", ".join([opts.dtype, *(w for w in opts.words() if w != opts.dtype)])
 
 
 def rollout_throughput(
@@ -316,9 +324,15 @@ def benchmark_main(
     argv: Sequence[str] | None = None,
 ) -> Any:
     """The `main` of a benchmark tool: parse flags, run, then `report_benchmark` the table
-    (printed; with `--out`, also saved as `<name>.md` / `<name>.json`). Returns the result."""
+    (printed; with `--out`, also saved as `<name>.md` / `<name>.json`). Returns the result.
+    A user error (`experiments.cli.UsageError`) is one line and exit status 2."""
     t0 = time.time()
-    args = parser().parse_args(argv)
-    result = run(args)
-    report_benchmark(name, to_markdown(result), result, args.out, t0=t0)
-    return result
+    p = parser()
+    args = p.parse_args(argv)
+
+    def go() -> Any:
+        result = run(args)
+        report_benchmark(name, to_markdown(result), result, args.out, t0=t0)
+        return result
+
+    return user_errors_exit(p.prog, go)

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.bench.harness import benchmark_main, device_label, time_calls
+from experiments.cli import EPILOG, ArgumentParser, nonneg_int, positive_int
 from wpjax import lifting
 
 # Datasheet HBM bandwidth (bytes/s) by jax device_kind substring.
@@ -216,26 +217,30 @@ def to_markdown(result: list[dict]) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--batch", type=int, default=256, help="batch size (default 256)")
-    p.add_argument("--time", type=int, default=1024, help="time steps (default 1024)")
-    p.add_argument("--channels", type=int, default=64, help="channels (default 64)")
-    p.add_argument("--levels", type=int, default=4, help="decomposition levels (default 4)")
+    p = ArgumentParser(prog="python -m experiments.bench.lifting", description=__doc__,
+                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--batch", type=positive_int, default=256, help="batch size (default 256)")
+    p.add_argument("--time", type=positive_int, default=1024, help="time steps (default 1024)")
+    p.add_argument("--channels", type=positive_int, default=64, help="channels (default 64)")
+    p.add_argument("--levels", type=positive_int, default=4,
+                   help="decomposition levels (default 4)")
     p.add_argument(
         "--wavelets", nargs="+", default=["haar", "db2", "cdf53", "cdf97"],
-        help="wavelets to time (default: all four)",
+        choices=list(lifting.WAVELETS), help="wavelets to time (default: all four)",
     )
     p.add_argument(
-        "--modes", nargs="+", default=["periodization", "causal"], help="boundary modes to time"
+        "--modes", nargs="+", default=["periodization", "causal"], choices=list(lifting.MODES),
+        help="boundary modes to time (default: both)",
     )
     p.add_argument(
         "--kernels", nargs="+", default=["auto", "xla"], choices=list(lifting.KERNELS),
         help="lifting paths to time (default: auto and xla; auto is the one-pass Pallas\n"
         "kernels for Haar and db2 periodization on a GPU, else xla; each path is timed once)",
     )
-    p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median is kept)")
+    p.add_argument("--repeats", type=positive_int, default=20,
+                   help="timed repetitions (median is kept; default 20)")
     p.add_argument(
-        "--loop", type=int, default=0,
+        "--loop", type=nonneg_int, default=0,
         help="time K chained round trips (and copies) in one jitted lax.fori_loop per call and\n"
         "divide by K, so host dispatch drops out (default 0: one call per timing)",
     )

@@ -2,7 +2,7 @@
 
     python -m experiments.bench.official                 # eager + torch.compile, paper configs
     python -m experiments.bench.official --also-wpjax    # + bench.train's cases, same process
-    python -m experiments.bench.official --quick --device cpu --impls eager   # tiny CPU check
+    python -m experiments.bench.official --preset quick --device cpu --impls eager   # CPU check
 
 The networks are the official classes, imported at run time from the git-ignored folder
 `.official/` (never copied into this repository; docs/performance.md says how to fill it):
@@ -23,7 +23,7 @@ The networks are the official classes, imported at run time from the git-ignored
 One "step" is therefore a full optimiser step. Batches are synthetic and already on the
 device (data loading is excluded, as in bench.train). Each step is timed with a device
 synchronisation after it (the official loops read the loss every step); the median over
-`--steps` steps after `--warmup` steps is kept. "compile_s" is the wall time of the first step
+`--timed-steps` steps after `--warmup` steps is kept. "compile_s" is the wall time of the first step
 (torch.compile's compilation happens there). torch.compile failures are caught and reported.
 TF32 is off, as in PyTorch's defaults and the official code's torch 1.13; `--tf32` turns it
 on (JAX uses TF32 for float32 matmuls on H100 by default).
@@ -54,6 +54,16 @@ from pathlib import Path
 from typing import Any
 
 from experiments.bench.harness import device_label, selected_train_cases, time_train_case, timed
+from experiments.cli import (
+    EPILOG,
+    ArgumentParser,
+    bench_preset_flag,
+    nonneg_int,
+    positive_int,
+    retired_flags,
+    trunks_flag,
+    user_errors_exit,
+)
 from experiments.rundir import REPO
 
 OFFICIAL = REPO / ".official"
@@ -132,9 +142,12 @@ class DPCase:
     total_steps: int = 100_000
 
 
-def torch_cases(quick: bool) -> list[tuple[str, str, BeTCase | DPCase]]:
-    """(group, name, sizes) of each torch trunk; the same configs as bench.train."""
-    if quick:
+def torch_cases(preset: str) -> list[tuple[str, str, BeTCase | DPCase]]:
+    """(group, name, sizes) of each torch trunk; the same configs as bench.train's at
+    `preset` ("paper" or "quick")."""
+    if preset not in ("paper", "quick"):
+        raise ValueError(f"preset must be 'paper' or 'quick', got {preset!r}")
+    if preset == "quick":
         mingpt = BeTCase(n_layer=2, n_head=2, n_embd=16, window=8, n_bins=8)
         wavelet = BeTCase(n_layer=2, n_head=2, n_embd=16, window=8, n_bins=8)
         dp = DPCase(horizon=8, n_layer=2, n_head=2, n_emb=16)
@@ -494,8 +507,8 @@ def run_torch(args: argparse.Namespace, on_row: Callable[[dict], None] | None = 
     if on_info:
         on_info(info)
     rows = []
-    for group, name, cfg in torch_cases(args.quick):
-        if args.only and name not in args.only:
+    for group, name, cfg in torch_cases(args.preset):
+        if args.trunks and name not in args.trunks:
             continue
         batches = args.bet_batches if group.startswith("BeT") else [args.dp_batch]
         for batch in batches:
@@ -509,7 +522,8 @@ def run_torch(args: argparse.Namespace, on_row: Callable[[dict], None] | None = 
                     build = build_bet if group.startswith("BeT") else build_dp
                     setup = build(off, name, cfg, batch, device, compile_mode=mode)
                     row.update(params=setup.params, notes=setup.notes)
-                    row.update(time_setup(setup, device, warmup=args.warmup, steps=args.steps))
+                    row.update(time_setup(setup, device, warmup=args.warmup,
+                                          steps=args.timed_steps))
                     row["samples_per_s"] = batch / (row["ms_per_step"] / 1e3)
                     print(f"{group:12s} {name:14s} {row['impl']:14s} batch {batch:5d} "
                           f"{row['samples_per_s']:10.0f} samples/s "
@@ -551,9 +565,9 @@ def run_wpjax(args: argparse.Namespace, on_row: Callable[[dict], None] | None = 
     if on_info:
         on_info({"jax_device": jdev, "jax": jax.__version__})
 
-    wanted = None if not args.only else {WPJAX_NAME.get(n, n) for n in args.only}
+    wanted = None if not args.trunks else {WPJAX_NAME.get(n, n) for n in args.trunks}
     rows = []
-    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.quick, wanted):
+    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.preset, wanted):
         for batch in _wpjax_batches(args, group):
             row = {"group": group, "name": name, "impl": "wpjax", "batch": batch,
                    "framework": f"jax {jax.__version__}"}
@@ -582,11 +596,10 @@ def run_wpjax_subprocess(args: argparse.Namespace) -> tuple[list[dict], str]:
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "experiments.bench.official", "--wpjax-only", "--out", tmp,
                "--bet-batches", *map(str, args.bet_batches), "--dp-batch", str(args.dp_batch),
-               "--wpjax-chunk", str(args.wpjax_chunk), "--wpjax-repeats", str(args.wpjax_repeats)]
-        if args.quick:
-            cmd.append("--quick")
-        if args.only:
-            cmd += ["--only", *args.only]
+               "--wpjax-chunk", str(args.wpjax_chunk), "--wpjax-repeats", str(args.wpjax_repeats),
+               "--preset", args.preset]
+        if args.trunks:
+            cmd += ["--trunks", *args.trunks]
         subprocess.run(cmd, cwd=REPO, check=True)
         res = json.loads((Path(tmp) / "bench_torch.json").read_text())
     return res["rows"], res.get("jax_device", "")
@@ -648,28 +661,34 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = ArgumentParser(prog="python -m experiments.bench.official", description=__doc__,
+                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
     cuda = torch is not None and torch.cuda.is_available()
     p.add_argument("--device", default="cuda" if cuda else "cpu",
                    help="torch device (default: cuda when available, else cpu)")
-    p.add_argument("--quick", action="store_true", help="tiny configs instead of the paper's")
+    bench_preset_flag(p)
     p.add_argument("--impls", nargs="+", choices=["eager", "compile"], default=["eager", "compile"],
                    help="torch execution modes (default: eager compile)")
     p.add_argument("--compile-mode", default="default", dest="compile_mode",
                    choices=["default", "reduce-overhead", "max-autotune",
                             "max-autotune-no-cudagraphs"],
                    help="torch.compile mode for --impls compile (default: default)")
-    p.add_argument("--only", nargs="+", choices=list(ALL_NAMES), default=None,
-                   help="subset of trunks: " + " ".join(ALL_NAMES))
-    p.add_argument("--bet-batches", type=int, nargs="+", default=None, dest="bet_batches",
-                   help="BeT kitchen batch sizes (default 64 1024; --quick: 8)")
-    p.add_argument("--dp-batch", type=int, default=None, dest="dp_batch",
-                   help="DP Push-T batch size (default 256; --quick: 8)")
-    p.add_argument("--warmup", type=int, default=20, help="untimed steps after the first")
-    p.add_argument("--steps", type=int, default=100, help="timed steps (median is kept)")
+    trunks_flag(p, ALL_NAMES)
+    retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks",
+                      "--steps": "now --timed-steps"})
+    p.add_argument("--bet-batches", type=positive_int, nargs="+", default=None,
+                   dest="bet_batches",
+                   help="BeT kitchen batch sizes (default 64 1024; --preset quick: 8)")
+    p.add_argument("--dp-batch", type=positive_int, default=None, dest="dp_batch",
+                   help="DP Push-T batch size (default 256; --preset quick: 8)")
+    p.add_argument("--warmup", type=nonneg_int, default=20,
+                   help="untimed steps after the first (default 20)")
+    p.add_argument("--timed-steps", type=positive_int, default=100, dest="timed_steps",
+                   help="timed optimiser steps (median is kept; default 100)")
     p.add_argument("--tf32", action="store_true",
                    help="allow TF32 matmuls/convs on CUDA (off by default, as in torch)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    p.add_argument("--threads", type=nonneg_int, default=0,
+                   help="torch CPU threads (0: torch default)")
     p.add_argument("--official", type=Path, default=OFFICIAL,
                    help="folder holding Wavelet_Policy/ and diffusion_policy/ "
                         f"(default {OFFICIAL})")
@@ -679,9 +698,9 @@ def parser() -> argparse.ArgumentParser:
                    help="time only the wpjax cases (no torch needed)")
     p.add_argument("--wpjax-subprocess", action="store_true", dest="wpjax_subprocess",
                    help="with --also-wpjax: run the wpjax cases in a child process")
-    p.add_argument("--wpjax-chunk", type=int, default=20, dest="wpjax_chunk",
+    p.add_argument("--wpjax-chunk", type=positive_int, default=20, dest="wpjax_chunk",
                    help="wpjax optimiser steps per timed chunk (bench.train --chunk)")
-    p.add_argument("--wpjax-repeats", type=int, default=5, dest="wpjax_repeats",
+    p.add_argument("--wpjax-repeats", type=positive_int, default=5, dest="wpjax_repeats",
                    help="wpjax timed chunks, median kept (bench.train --repeats)")
     p.add_argument("--merge", type=Path, nargs="+", default=None,
                    help="no run: merge these bench_torch.json (or bench_train.json) files into "
@@ -692,11 +711,11 @@ def parser() -> argparse.ArgumentParser:
 
 
 def resolve(args: argparse.Namespace) -> argparse.Namespace:
-    """Fill batch defaults that depend on --quick."""
+    """Fill batch defaults that depend on --preset."""
     if args.bet_batches is None:
-        args.bet_batches = [8] if args.quick else [64, 1024]
+        args.bet_batches = [8] if args.preset == "quick" else [64, 1024]
     if args.dp_batch is None:
-        args.dp_batch = 8 if args.quick else 256
+        args.dp_batch = 8 if args.preset == "quick" else 256
     return args
 
 
@@ -753,6 +772,10 @@ def merge(files: list[Path]) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     """Run and print (optionally save) the tables."""
+    user_errors_exit("python -m experiments.bench.official", lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> None:
     args = resolve(parser().parse_args(argv))
     if args.merge:
         print(save(merge(args.merge), args.out))

@@ -13,12 +13,14 @@ episodes/s over all processes (total / slowest process's wall time), "episodes/s
 env steps/s / 300 (bench.eval's definition, comparable to the MJX table), and the mean
 steps/s of one process. The policy's own cost is included (negligible for these policies).
 
-`--dp-samplers ddim-10 ddpm-100` adds rows with a diffusion policy in the loop, evaluated the
+`--samplers ddim-10 ddpm-100` adds rows with a diffusion policy in the loop, evaluated the
 way Diffusion Policy evaluates on the original env: a gymnasium `AsyncVectorEnv` of
 `--dp-envs` envs (one process each, state observations), whose states are turned into our
-20-d keypoint observation, and one batched policy call (`harness.dp_policy`'s DP-T, paper
-size unless `--dp-quick`, jitted on JAX's default device, the GPU where there is one) per
-`n_action_steps` (8) env steps. This is the same policy and the same per-call work as
+20-d keypoint observation, and one batched policy call (`harness.dp_policy`'s DP-T, or
+DP-Wavelet with `--trunk dp-wavelet`, at the `--preset`'s size, jitted on JAX's default
+device, the GPU where there is one) per `n_action_steps` (8) env steps, for `--dp-env-steps`
+steps per env; the sampling flags (`--dtype`, `--gelu`, `--attn-impl`, ...) are those of
+`bench.eval`. This is the same policy and the same per-call work as
 `bench.eval`'s "with policy" column, so the two tables compare env + policy against env +
 policy. Episodes end and reset inside the vector env as they come (the observation history
 is not reset there; throughput does not depend on it). The policy's share of the wall time
@@ -44,12 +46,17 @@ from typing import Any
 import numpy as np
 
 from experiments.cli import (
-    numerics_flags,
+    EPILOG,
+    ArgumentParser,
+    add_sampling_flags,
+    bench_preset_flag,
+    nonneg_int,
+    positive_float,
     positive_int,
-    sampler_arg,
-    sampling_numerics,
-    sampling_words,
+    retired_flags,
+    sampling_options,
     trunk_flag,
+    user_errors_exit,
 )
 
 ENV_ID = "gym_pusht/PushT-v0"
@@ -210,7 +217,7 @@ def run_dp(policy: Any, params: Any, label: str, n_envs: int, args: argparse.Nam
         obs, _ = envs.reset(seed=args.seed)
         hist = np.repeat(np.asarray(obs)[:, None], to, axis=1)
         key = jax.random.PRNGKey(args.seed)
-        rounds = max(1, -(-args.dp_steps // na))
+        rounds = max(1, -(-args.dp_env_steps // na))
         policy_s = env_s = 0.0
         for r in range(rounds + 1):  # round 0 compiles and warms up, untimed
             key, sub = jax.random.split(key)
@@ -255,19 +262,16 @@ def run(args: argparse.Namespace) -> dict:
                   f"{row['episodes_per_s']:8.2f} episodes/s ({row['steps_per_s_per_process']:.0f} "
                   f"steps/s per process, success {row['success_rate']:.2f})", flush=True)
     params = None
-    numerics = sampling_numerics(args)
-    extras = [x for x in (numerics["precision"], numerics["dtype"]) if x] + sampling_words(
-        **{k: v for k, v in numerics.items() if k not in ("precision", "dtype")})
-    for sampler, steps in args.dp_samplers:
+    for sampler, steps in args.samplers:
         # jax only for the DP rows: the env workers import this module without it
         from experiments.bench.harness import DP_TRUNKS, dp_policy
 
-        policy, params = dp_policy(args.dp_quick, sampler, steps, params, trunk=args.trunk,
-                                   **numerics)
+        options = sampling_options(args, sampler=sampler, denoising_steps=steps)
+        policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
         name = DP_TRUNKS[args.trunk][0]
-        label = f"{name} {'quick' if args.dp_quick else 'paper'} {sampler}-{steps}"
-        if extras:
-            label += f" ({', '.join(extras)})"
+        label = f"{name} {args.preset} {sampler}-{steps}"
+        if options.words():
+            label += f" ({', '.join(options.words())})"
         for n in args.dp_envs:
             row = run_dp(policy, params, label, n, args)
             rows.append(row)
@@ -320,7 +324,9 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = ArgumentParser(prog="python -m experiments.bench.original_env",
+                                description=__doc__, epilog=EPILOG,
+                                formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--processes", type=positive_int, nargs="+", default=[os.cpu_count() or 1],
                    help=f"worker process counts to measure (default: cores = {os.cpu_count()})")
     p.add_argument("--episodes", type=positive_int, default=10,
@@ -328,24 +334,26 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", nargs="*", choices=["random", "heuristic"],
                    default=["random", "heuristic"],
                    help="fixed policies (default: both; `--policies` alone: none)")
-    p.add_argument("--dp-samplers", type=sampler_arg, nargs="*", default=[], dest="dp_samplers",
-                   help="also run DP-T in the loop with these samplers, e.g. ddim-10 ddpm-100")
     p.add_argument("--dp-envs", type=positive_int, nargs="+", default=[os.cpu_count() or 1],
                    dest="dp_envs", help="envs (= processes) of the DP rows (default: cores)")
-    p.add_argument("--dp-steps", type=positive_int, default=96, dest="dp_steps",
-                   help="timed control steps per env of the DP rows (after one warm-up call)")
-    p.add_argument("--dp-quick", action="store_true", dest="dp_quick",
-                   help="tiny DP-T instead of the paper's (a quick check)")
-    trunk_flag(p, "--dp-trunk")
-    numerics_flags(p, "--dp-")
+    p.add_argument("--dp-env-steps", type=positive_int, default=96, dest="dp_env_steps",
+                   help="timed control steps per env of the DP rows (after one warm-up call; "
+                        "default 96)")
+    bench_preset_flag(p, "DP policy of the DP rows")
+    trunk_flag(p)
+    # --samplers: the DP rows, one per sampler (none by default: fixed policies only)
+    add_sampling_flags(p, samplers=[], retired_prefix="--dp-")
+    retired_flags(p, {"--dp-quick": "now --preset quick", "--dp-trunk": "now --trunk",
+                      "--dp-steps": "now --dp-env-steps"})
     p.add_argument("--obs-type", default="environment_state_agent_pos", dest="obs_type",
                    choices=["environment_state_agent_pos", "state"],
                    help="gym-pusht obs_type (default: T keypoints + agent, the low-dim input)")
-    p.add_argument("--seed", type=int, default=0, help="base seed of resets and random actions")
+    p.add_argument("--seed", type=nonneg_int, default=0,
+                   help="base seed of resets and random actions (default 0)")
     p.add_argument("--start-method", default="spawn", dest="start_method",
                    choices=["spawn", "forkserver", "fork"], help="multiprocessing start method")
-    p.add_argument("--timeout", type=float, default=1800.0,
-                   help="seconds to wait for each worker's result")
+    p.add_argument("--timeout", type=positive_float, default=1800.0,
+                   help="seconds to wait for each worker's result (default 1800)")
     p.add_argument("--out", type=Path, default=None,
                    help="folder for bench_pusht_original.{md,json}")
     return p
@@ -353,6 +361,10 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Run and print (optionally save) the table."""
+    user_errors_exit("python -m experiments.bench.original_env", lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> None:
     args = parser().parse_args(argv)
     _quiet_env()
     result = run(args)

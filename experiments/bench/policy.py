@@ -1,7 +1,7 @@
 """Diffusion-policy call time against batch size: the latency of one policy call.
 
     python -m experiments.bench.policy                                 # DP-T, DDIM-10
-    python -m experiments.bench.policy --batch 1 16 --quick --repeats 3   # small CPU check
+    python -m experiments.bench.policy --batch 1 16 --preset quick --repeats 3   # CPU check
 
 One policy call is `vmap(policy.act)` over `--batch` observation histories (Push-T's 20-d
 keypoint observations, 2 steps), jitted on JAX's default device: the whole sampler (DDIM or
@@ -13,7 +13,7 @@ DP-Wavelet at the paper's Push-T size, freshly initialised: the time does not de
 weights).
 
 Each attention form of `--attn-impl` (default: both, `einsum` then `reduce`;
-`DiffusionConfig.inference_attn_impl`) is timed at every batch size with the other sampling
+`SamplingOptions.attn_impl`) is timed at every batch size with the other sampling
 options as given. Inputs stay on the device and each timed call is waited for, so a row
 is the policy's own time: the median (and min) of `--repeats` calls after one untimed call,
 which compiles (its time is reported too). The last columns give windows/s and each form's
@@ -49,15 +49,19 @@ from experiments.bench.harness import (
     device_label,
     dp_label,
     dp_policy,
+    sampling_record,
+    sampling_text,
     time_calls,
     timed,
 )
 from experiments.cli import (
-    numerics_flags,
-    numerics_label_of,
+    EPILOG,
+    ArgumentParser,
+    add_sampling_flags,
+    bench_preset_flag,
     positive_int,
-    sampler_arg,
-    sampling_numerics,
+    retired_flags,
+    sampling_options,
     trunk_flag,
 )
 
@@ -166,15 +170,14 @@ def run(args: argparse.Namespace) -> dict:
     """Every (sampler, attention form, batch, XLA option set) case; returns {"device",
     "policy", "rows"}. Each row's `vs_first` is its speed against the first case (first form,
     first option set) at the same sampler and batch."""
-    numerics = sampling_numerics(args)
     option_sets = args.xla_options
     rows: list[dict[str, Any]] = []
     params = None
     for sampler, steps in args.samplers:
         for impl in args.attn_impl:
-            kw = {**numerics, "attn_impl": impl}
-            policy, params = dp_policy(args.quick, sampler, steps, params, trunk=args.trunk,
-                                       **kw)
+            options = sampling_options(args, sampler=sampler, denoising_steps=steps,
+                                       attn_impl=impl)
+            policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
             for b in args.batch:
                 key = jax.random.PRNGKey(b)
                 if option_sets == [{}] and args.rounds == 1:
@@ -184,9 +187,9 @@ def run(args: argparse.Namespace) -> dict:
                                                args.rounds, key)
                 for opts, t in zip(option_sets, results):
                     rows.append(_row(rows, f"{sampler}-{steps}", impl, b, opts, t))
-    numerics.pop("attn_impl")
+    sampling = sampling_record(options.replace(attn_impl=None))  # the form is a column
     return {"device": device_label(),
-            "policy": dp_label(args.trunk, args.quick, params), **numerics,
+            "policy": dp_label(args.trunk, args.preset, params), "sampling": sampling,
             "attn_impls": list(args.attn_impl), "repeats": args.repeats,
             "rounds": args.rounds, "xla_options": [options_label(o) for o in option_sets],
             "rows": rows}
@@ -213,7 +216,7 @@ def _row(rows: list[dict[str, Any]], sampler: str, impl: str, batch: int,
 def to_markdown(result: dict) -> str:
     """Markdown table of `run`'s rows (an XLA-options column where sets other than the
     default were timed)."""
-    numerics = numerics_label_of(result)  # the attention form is a column, not in `result`
+    numerics = sampling_text(result["sampling"])  # the attention form is a column
     first = result["attn_impls"][0]
     sets = result.get("xla_options", ["default"])
     with_opts = sets != ["default"]
@@ -243,16 +246,16 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = ArgumentParser(prog="python -m experiments.bench.policy", description=__doc__,
+                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--batch", type=positive_int, nargs="+", default=[1, 16, 128, 1024, 8192],
                    help="windows per policy call (default 1 16 128 1024 8192)")
-    p.add_argument("--samplers", type=sampler_arg, nargs="+", default=[("ddim", 10)],
-                   help="e.g. ddim-10 ddpm-100 (default ddim-10)")
     p.add_argument("--repeats", type=positive_int, default=20,
                    help="timed calls per case after the untimed first one (default 20)")
-    p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
-    trunk_flag(p, "--trunk")
-    numerics_flags(p, attn_impls=True)
+    bench_preset_flag(p, "policy")
+    trunk_flag(p)
+    add_sampling_flags(p, samplers=["ddim-10"], attn_impls=True, retired_prefix="--")
+    retired_flags(p, {"--quick": "now --preset quick"})
     p.add_argument("--xla-options", type=parse_xla_options, nargs="+", default=[{}],
                    metavar="SET",
                    help="sets of XLA compiler options to time, each `default` or "

@@ -2,7 +2,7 @@
 
     python -m experiments.bench.profile_eval                        # DP-T DDIM-10, 16,384 envs
     python -m experiments.bench.profile_eval --n-envs 4096 --samplers ddim-10 ddpm-100
-    python -m experiments.bench.profile_eval --quick --n-envs 8 --steps 8   # tiny CPU check
+    python -m experiments.bench.profile_eval --preset quick --n-envs 8 --env-steps 8   # CPU
 
 For each (envs, sampler) the program `bench.eval` times (`wpjax.evaluate.make_rollout`: Push-T
 with DP-T, or with `--trunk dp-wavelet` DP-Wavelet, at the paper's size in the loop, policy
@@ -33,7 +33,14 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
-from experiments.bench.harness import benchmark_main, device_label, dp_label, dp_policy
+from experiments.bench.harness import (
+    benchmark_main,
+    device_label,
+    dp_label,
+    dp_policy,
+    sampling_record,
+    sampling_text,
+)
 from experiments.bench.profiling import (
     add_trace_flags,
     breakdown,
@@ -45,10 +52,13 @@ from experiments.bench.profiling import (
     traced_run,
 )
 from experiments.cli import (
-    numerics_flags,
-    numerics_label_of,
-    sampler_arg,
-    sampling_numerics,
+    EPILOG,
+    ArgumentParser,
+    add_sampling_flags,
+    bench_preset_flag,
+    positive_int,
+    retired_flags,
+    sampling_options,
     trunk_flag,
 )
 from wpjax.evaluate import make_rollout
@@ -99,12 +109,12 @@ def run(args: argparse.Namespace) -> dict:
     env = P.PushT()
     rows, params = [], None
     for sampler, n_steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, n_steps, params, trunk=args.trunk,
-                                   **sampling_numerics(args))
+        options = sampling_options(args, sampler=sampler, denoising_steps=n_steps)
+        policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
-            r = profile_rollout(env, policy, params, n_envs=n, steps=args.steps,
+            r = profile_rollout(env, policy, params, n_envs=n, steps=args.env_steps,
                                 depth=args.depth, trace_dir=tdir)
             r["sampler"] = f"{sampler}-{n_steps}"
             rows.append(r)
@@ -113,15 +123,15 @@ def run(args: argparse.Namespace) -> dict:
                   f"{r['kernel_ms_per_step']:.2f} ms ({100 * pol / r['kernel_ms_per_step']:.0f}% "
                   f"policy)", flush=True)
     return {"device": device_label(),
-            "policy": dp_label(args.trunk, args.quick, params),
-            **sampling_numerics(args),
+            "policy": dp_label(args.trunk, args.preset, params),
+            "sampling": sampling_record(options),
             "command_buffers": bool(args.command_buffers), "rows": rows}
 
 
 def to_markdown(result: dict, top: int = 14) -> str:
     """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
     and primitive tables."""
-    numerics = numerics_label_of(result)
+    numerics = sampling_text(result["sampling"])
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics})", ""]
     for r in result["rows"]:
         lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,
@@ -131,16 +141,17 @@ def to_markdown(result: dict, top: int = 14) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--n-envs", type=int, nargs="+", default=[16384], dest="n_envs",
-                   help="parallel env counts (default 16384)")
-    p.add_argument("--samplers", type=sampler_arg, nargs="+", default=[("ddim", 10)],
-                   help="e.g. ddim-10 ddpm-100 (default ddim-10)")
-    p.add_argument("--steps", type=int, default=16,
+    p = ArgumentParser(prog="python -m experiments.bench.profile_eval",
+                                description=__doc__, epilog=EPILOG,
+                                formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n-envs", type=positive_int, nargs="+", default=[16384], dest="n_envs",
+                   help="parallel env counts, each profiled (default 16384)")
+    p.add_argument("--env-steps", type=positive_int, default=16, dest="env_steps",
                    help="control steps in the traced rollout (default 16: two policy calls)")
-    p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
-    trunk_flag(p, "--trunk")
-    numerics_flags(p)
+    bench_preset_flag(p, "policy")
+    trunk_flag(p)
+    add_sampling_flags(p, samplers=["ddim-10"], retired_prefix="--")
+    retired_flags(p, {"--quick": "now --preset quick", "--steps": "now --env-steps"})
     add_trace_flags(p, "the rollout as bench.eval runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
     return p

@@ -1,8 +1,8 @@
 """Where a train step's kernel time goes: a profile of bench.train's cases.
 
     python -m experiments.bench.profile_train                        # all four, paper configs
-    python -m experiments.bench.profile_train --only WaveletNet DP-Wavelet --depth 4
-    python -m experiments.bench.profile_train --quick --chunk 2      # tiny CPU check
+    python -m experiments.bench.profile_train --trunks WaveletNet DP-Wavelet --depth 4
+    python -m experiments.bench.profile_train --preset quick --chunk 2      # tiny CPU check
 
 For each case the engine's vmapped, scanned `train_chunk` (one seed, as in `bench.train`) is
 compiled once, warmed up, then run under `jax.profiler.trace`. The trace's device plane
@@ -53,6 +53,14 @@ from experiments.bench.profiling import (
     traced_run,
     without_command_buffers,
 )
+from experiments.cli import (
+    EPILOG,
+    ArgumentParser,
+    bench_preset_flag,
+    positive_int,
+    retired_flags,
+    trunks_flag,
+)
 from wpjax.train import make_train
 
 __all__ = ["NO_COMMAND_BUFFERS", "classify", "op_names", "without_command_buffers", "main"]
@@ -101,7 +109,7 @@ def run(args: argparse.Namespace) -> dict:
     """Profile every selected case; returns {"device", "rows"}."""
     keep_command_buffers(args.command_buffers)
     rows = []
-    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.quick, args.only):
+    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.preset, args.trunks):
         tdir = str(Path(args.trace_dir) / name) if args.trace_dir else None
         if args.conv_impl is not None:
             pcfg = with_conv_impl(pcfg, args.conv_impl)
@@ -128,12 +136,14 @@ def to_markdown(result: dict, top: int = 12) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="tiny configs instead of the paper's")
-    p.add_argument("--chunk", type=int, default=20,
+    p = ArgumentParser(prog="python -m experiments.bench.profile_train",
+                                description=__doc__, epilog=EPILOG,
+                                formatter_class=argparse.RawTextHelpFormatter)
+    bench_preset_flag(p)
+    p.add_argument("--chunk", type=positive_int, default=20,
                    help="optimiser steps in the traced chunk (bench.train's default, 20)")
-    p.add_argument("--only", nargs="+", default=None,
-                   help="subset of trunks: MinGPT WaveletNet DP-T DP-Wavelet")
+    trunks_flag(p)
+    retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks"})
     p.add_argument("--conv-impl", choices=["conv", "matmul"], default=None, dest="conv_impl",
                    help="dilated-conv implementation of the wavelet trunks (default: the presets')")
     add_trace_flags(p, "the step as bench.train runs it")

@@ -26,6 +26,7 @@ from typing import Any
 import jax
 
 from experiments.bench.harness import timed
+from experiments.cli import positive_int
 
 _INSTR = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name="([^"]*)"')
 # the outermost Flax module of a name stack: `Name`, or `jvp(Name)` / `transpose(jvp(Name))`
@@ -163,7 +164,7 @@ def row_markdown(title: str, row: dict[str, Any], tables: Sequence[str], top: in
 def add_trace_flags(p: argparse.ArgumentParser, what: str) -> None:
     """The profilers' shared flags: --depth, --trace-dir, --command-buffers (`what`: the
     program as its benchmark runs it, for the help text)."""
-    p.add_argument("--depth", type=int, default=3,
+    p.add_argument("--depth", type=positive_int, default=3,
                    help="module names kept in the by-module table (default 3)")
     p.add_argument("--trace-dir", default=None,
                    help="keep the raw traces here (one folder per case; default: a temp dir)")

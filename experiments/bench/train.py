@@ -1,7 +1,7 @@
 """Train-step throughput (samples/s) of the wavelet trunks against their baselines, same run.
 
     python -m experiments.bench.train                   # all four, paper configs
-    python -m experiments.bench.train --quick           # tiny configs (CI smoke test)
+    python -m experiments.bench.train --preset quick    # tiny configs (CI smoke test)
 
 Configs (paper scale, REFERENCE.md sections 3 and 5):
   * BeT kitchen: MinGPT 6 layers / 6 heads / 120 embd vs WaveletNet 4 levels / 120 embd /
@@ -28,12 +28,20 @@ from experiments.bench.harness import (
     time_train_case,
     with_conv_impl,
 )
+from experiments.cli import (
+    EPILOG,
+    ArgumentParser,
+    bench_preset_flag,
+    positive_int,
+    retired_flags,
+    trunks_flag,
+)
 
 
 def run(args: argparse.Namespace) -> dict:
     """Run every case; returns {"device": ..., "rows": [...]}."""
     rows = []
-    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.quick, args.only):
+    for group, name, pcfg, tcfg, od, ad, make in selected_train_cases(args.preset, args.trunks):
         has_convs = hasattr(pcfg.trunk, "conv_impl")
         impls = (args.conv_impl or [pcfg.trunk.conv_impl]) if has_convs else [None]
         for impl in impls:
@@ -74,13 +82,16 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="tiny configs instead of the paper's")
-    p.add_argument("--chunk", type=int, default=20, help="optimiser steps per timed chunk")
-    p.add_argument("--repeats", type=int, default=5, help="timed chunks (median is kept)")
-    p.add_argument("--only", nargs="+", default=None,
-                   help="subset of trunks: MinGPT WaveletNet DP-T DP-Wavelet")
-    p.add_argument("--seeds", type=int, default=1,
+    p = ArgumentParser(prog="python -m experiments.bench.train", description=__doc__,
+                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    bench_preset_flag(p)
+    p.add_argument("--chunk", type=positive_int, default=20,
+                   help="optimiser steps per timed chunk (default 20)")
+    p.add_argument("--repeats", type=positive_int, default=5,
+                   help="timed chunks (median is kept; default 5)")
+    trunks_flag(p)
+    retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks"})
+    p.add_argument("--seeds", type=positive_int, default=1,
                    help="seeds vmapped in one program, as in training (default 1)")
     p.add_argument("--conv-impl", nargs="+", choices=["conv", "matmul"], default=None,
                    dest="conv_impl",
