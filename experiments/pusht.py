@@ -4,6 +4,7 @@
     python -m experiments.pusht --seeds 3 --preset paper --max-seconds 540 --out runs/pt --resume
     python -m experiments.pusht collect --n-demos 200 --data demos.npz
     python -m experiments.pusht --zarr pusht_cchi_v7_replay.zarr   # train on DP's original demos
+    python -m experiments.pusht --resume --out DIR --dtype bfloat16  # re-evaluate in bf16
 
 Re-creates the Push-T column of the paper's Table 3 on our own MJX Push-T (envs/pusht.py) with
 our own scripted expert (envs/pusht_expert.py): it is not the original pymunk env and not the
@@ -41,7 +42,7 @@ from wpjax import data as wdata
 from wpjax import viz
 from wpjax.algos import diffusion
 from wpjax.nn import DPWaveletConfig, TDiffConfig
-from wpjax.nn.blocks import GELUS
+from wpjax.sampling import SamplingOptions
 from wpjax.train import TrainConfig, fit
 
 METHOD_NAMES = {"dp_t": "DP-Transformer", "dp_wavelet": "DP-Wavelet"}
@@ -60,12 +61,8 @@ class PushTPreset:
     train: TrainConfig
     n_eval_envs: int  # random starts per seed
     n_protocol: int = 50  # the original protocol's starts per seed
-    eval_sampler: str = "ddim"
-    eval_steps: int = 10
-    eval_dtype: str | None = None  # DiffusionConfig.inference_dtype of the evaluation (None: f32)
-    # DiffusionConfig.inference_gelu of the evaluation, for the trunks that have a `gelu` field
-    # (DP-T, DP-Wavelet; None: the trained erf form)
-    eval_gelu: str | None = None
+    # how the evaluation samples every method (its `gelu` only where the trunk has the field)
+    eval_sampling: SamplingOptions = SamplingOptions(sampler="ddim", denoising_steps=10)
     expert_batch: int = 32
     n_record: int = 4
 
@@ -96,8 +93,7 @@ def quick() -> PushTPreset:
         ),
         n_eval_envs=64,
         n_protocol=50,
-        eval_sampler="ddim",
-        eval_steps=10,
+        eval_sampling=SamplingOptions(sampler="ddim", denoising_steps=10),
         expert_batch=8,
         n_record=2,
     )
@@ -112,8 +108,7 @@ def paper(steps: int = 100_000) -> PushTPreset:
         train=TrainConfig.dp_pusht(steps=steps),
         n_eval_envs=1000,
         n_protocol=50,
-        eval_sampler="ddpm",
-        eval_steps=100,
+        eval_sampling=SamplingOptions(sampler="ddpm", denoising_steps=100),
         expert_batch=256,
         n_record=4,
     )
@@ -136,8 +131,7 @@ def tiny() -> PushTPreset:
                                   ckpt_every=4, ema=True),
         n_eval_envs=4,
         n_protocol=2,
-        eval_sampler="ddim",
-        eval_steps=2,
+        eval_sampling=SamplingOptions(sampler="ddim", denoising_steps=2),
         expert_batch=2,
         n_record=1,
     )
@@ -154,7 +148,9 @@ def load_or_collect(
 ) -> wdata.EpisodeDataset:
     """Demo dataset at `path`; collected with the scripted expert (and saved) when missing."""
     if path.exists():
-        ds = wdata.load_npz(path)
+        with cli.user_errors(f"--data {path}", "pass a demo .npz written by `python -m "
+                             "experiments.pusht collect`, or a new --data path to collect"):
+            ds = wdata.load_npz(path)
         if len(ds.episode_ends) < n_demos:
             raise SystemExit(
                 f"{path} holds {len(ds.episode_ends)} demos, fewer than the {n_demos} asked for; "
@@ -249,42 +245,45 @@ def load_eval(path: Path, **meta: Any) -> dict[str, Any] | None:
 # ----------------------------------------------------------------------------- run
 
 
-def _eval_gelu(cfg: diffusion.DiffusionConfig, preset: PushTPreset) -> str | None:
-    """The evaluation's GELU form for `cfg`: `preset.eval_gelu` where the trunk has one."""
-    return preset.eval_gelu if hasattr(cfg.trunk, "gelu") else None
+def eval_config(cfg: diffusion.DiffusionConfig, preset: PushTPreset
+                ) -> diffusion.DiffusionConfig:
+    """`cfg` sampling as the evaluation does: `preset.eval_sampling`, its GELU form only where
+    the trunk has a `gelu` field."""
+    opts = preset.eval_sampling
+    if opts.gelu is not None and not hasattr(cfg.trunk, "gelu"):
+        opts = opts.replace(gelu=None)
+    return cfg.with_sampling(opts)
 
 
 def _eval_policy(cfg: diffusion.DiffusionConfig, preset: PushTPreset):
-    return diffusion.make_policy(dataclasses.replace(
-        cfg, sampler=preset.eval_sampler, num_inference_steps=preset.eval_steps,
-        inference_dtype=preset.eval_dtype, inference_gelu=_eval_gelu(cfg, preset)))
+    return diffusion.make_policy(eval_config(cfg, preset))
 
 
 def _sampler_name(preset: PushTPreset, cfg: diffusion.DiffusionConfig | None = None) -> str:
-    """'ddim-10', with an evaluation dtype 'ddim-10 bfloat16', with `cfg`'s evaluation GELU
-    'ddim-10 tanh-gelu' (also eval.npz's key)."""
-    name = f"{preset.eval_sampler}-{preset.eval_steps}"
-    name = f"{name} {preset.eval_dtype}" if preset.eval_dtype else name
-    gelu = _eval_gelu(cfg, preset) if cfg is not None else None
-    return f"{name} {gelu}-gelu" if gelu else name
+    """The evaluation's `SamplingOptions.label()`, for `cfg`'s trunk when given: 'ddim-10',
+    'ddim-10 bfloat16', 'ddim-10 tanh-gelu', ... (also eval.npz's key)."""
+    if cfg is None:
+        return preset.eval_sampling.label()
+    return eval_config(cfg, preset).sampling.label()
+
+
+def preset_from_args(args: argparse.Namespace) -> PushTPreset:
+    """The `--preset` with the flags that change it: --steps, --n-demos and the sampling
+    flags (the evaluation's `eval_sampling`)."""
+    preset: PushTPreset = PRESETS[args.preset]()
+    if args.steps is not None:
+        preset = dataclasses.replace(preset,
+                                     train=dataclasses.replace(preset.train, steps=args.steps))
+    if args.n_demos is not None:
+        preset = dataclasses.replace(preset, n_demos=args.n_demos)
+    return dataclasses.replace(preset,
+                               eval_sampling=cli.sampling_options(args, preset.eval_sampling))
 
 
 def run(args: argparse.Namespace) -> Path:
     """Train, evaluate and report; returns the run directory."""
     t0 = time.time()
-    preset: PushTPreset = PRESETS[args.preset]() if args.steps is None else (
-        dataclasses.replace(PRESETS[args.preset](),
-                            train=dataclasses.replace(PRESETS[args.preset]().train,
-                                                      steps=args.steps)))
-    if args.n_demos is not None:
-        preset = dataclasses.replace(preset, n_demos=args.n_demos)
-    if args.eval_sampler is not None:
-        preset = dataclasses.replace(preset, eval_sampler=args.eval_sampler[0],
-                                     eval_steps=args.eval_sampler[1])
-    if args.eval_dtype is not None:
-        preset = dataclasses.replace(preset, eval_dtype=args.eval_dtype)
-    if args.eval_gelu is not None:
-        preset = dataclasses.replace(preset, eval_gelu=args.eval_gelu)
+    preset = preset_from_args(args)
     methods = args.methods or [m for m, _ in preset.policies]
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
@@ -293,7 +292,9 @@ def run(args: argparse.Namespace) -> Path:
     run_dir = rundir.make_run_dir("pusht", preset.name, out=args.out, resume=args.resume)
     print(f"run directory: {run_dir}", flush=True)
     if args.zarr is not None:
-        dataset = wdata.load_zarr(args.zarr)
+        with cli.user_errors(f"--zarr {args.zarr}", "pass Diffusion Policy's "
+                             "pusht_cchi_v7_replay.zarr folder"):
+            dataset = wdata.load_zarr(args.zarr)
     else:
         data_path = args.data or (rundir.RUNS / "pusht" / "demos" /
                                   f"expert-{preset.n_demos}-seed{args.data_seed}.npz")
@@ -304,7 +305,7 @@ def run(args: argparse.Namespace) -> Path:
                          f"{dataset.action.shape}")
 
     env = P.PushT()
-    n_envs = args.n_envs or preset.n_eval_envs
+    n_envs = preset.n_eval_envs if args.n_envs is None else args.n_envs
     results: dict[str, Any] = {}
     curves = {}
     for method in methods:
@@ -394,10 +395,15 @@ def run(args: argparse.Namespace) -> Path:
 
 def parser() -> argparse.ArgumentParser:
     """CLI flags (shared ones from experiments.cli)."""
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m experiments.pusht", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS))],
+        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS),
+                                   methods=list(METHOD_NAMES))],
+        epilog="presets: quick = 2-core CPU in about 10 minutes (DDIM-10 evaluation); paper = "
+               "the paper's DP-T / DP-Wavelet on a GPU (DDPM-100, DP's); tiny = the test "
+               "suite's smoke run. The sampling flags set how the evaluation samples; with "
+               "--resume only the evaluation reruns when they change. " + cli.EPILOG,
     )
     cli.add_demo_flags(
         p, demos="expert", default_data="runs/pusht/demos/expert-<n>-seed<k>.npz",
@@ -407,32 +413,40 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--zarr", type=Path, default=None,
                    help="train on Diffusion Policy's pusht_cchi_v7_replay.zarr instead")
-    p.add_argument("--eval-sampler", type=cli.sampler_arg, default=None, dest="eval_sampler",
-                   help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
-                        "paper: ddpm-100, DP's)")
-    p.add_argument("--eval-dtype", choices=[d for d in diffusion.INFERENCE_DTYPES if d],
-                   default=None, dest="eval_dtype",
-                   help="compute dtype of the policy network while evaluating (default "
-                        "float32; bfloat16 samples faster on a GPU and changes the numerics, "
-                        "docs/algorithms.md); with --resume only the evaluation reruns")
-    p.add_argument("--eval-gelu", choices=list(GELUS), default=None, dest="eval_gelu",
-                   help="GELU form of the DP-T and DP-Wavelet networks while evaluating: "
-                        "tanh, the approximation that samples faster on a GPU "
-                        "(DiffusionConfig.inference_gelu; default: the trained erf form); with "
-                        "--resume only the evaluation reruns")
+    cli.add_sampling_flags(p, sampler_default="the preset's; quick ddim-10, paper ddpm-100, DP's")
+    cli.retired_flags(p, {"--eval-sampler": "now --sampler", "--eval-dtype": "now --dtype",
+                          "--eval-gelu": "now --gelu"})
     return p
 
 
+def check_args(args: argparse.Namespace) -> PushTPreset:
+    """The preset the flags ask for, and every evaluated method's config built from it, so
+    that a bad combination is a `cli.UsageError` before any training."""
+    preset = preset_from_args(args)
+    for method in args.methods or [m for m, _ in preset.policies]:
+        with cli.user_errors(cli.given_sampling_flags(args)):
+            eval_config(preset.policy_config(method), preset)
+    if args.zarr is not None and args.data is not None:
+        raise cli.UsageError("--zarr and --data both name the demos; pass one of them")
+    return preset
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of `python -m experiments.pusht`."""
-    args = parser().parse_args(argv)
-    if args.command == "collect":
-        preset = PRESETS[args.preset]()
-        n = args.n_demos or preset.n_demos
-        cli.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
-            path, n, seed=args.data_seed, batch=preset.expert_batch))
-        return
-    run(args)
+    """Entry point of `python -m experiments.pusht`: a user error (bad flag or file) is one
+    line and exit status 2."""
+    p = parser()
+    args = p.parse_args(argv)
+
+    def go() -> None:
+        preset = check_args(args)
+        if args.command == "collect":
+            n = args.n_demos or preset.n_demos
+            cli.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
+                path, n, seed=args.data_seed, batch=preset.expert_batch))
+            return
+        run(args)
+
+    cli.user_errors_exit(p.prog, go)
 
 
 if __name__ == "__main__":

@@ -5,9 +5,11 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 
 from experiments import pusht as exp
 from wpjax import data as wdata
+from wpjax.sampling import SamplingOptions
 
 
 def _demo_file(path):
@@ -63,30 +65,37 @@ def test_tiny_run_writes_tables_plots_and_parses(tmp_path):
                          sampler="ddim-2") is None
     assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=4,
                          sampler="ddim-2") is not None
-    # nor does an evaluation in another dtype (--eval-dtype): its sampler key differs
-    bf16 = dataclasses.replace(exp.tiny(), eval_dtype="bfloat16")
+    # nor does an evaluation in another dtype (--dtype): its sampler key differs
+    bf16 = dataclasses.replace(
+        exp.tiny(), eval_sampling=exp.tiny().eval_sampling.replace(dtype="bfloat16"))
     assert exp._sampler_name(bf16) == "ddim-2 bfloat16"
     assert exp.load_eval(out / "dp_t" / "eval.npz", n_envs=4, seeds=[0, 1], steps=4,
                          sampler=exp._sampler_name(bf16)) is None
 
 
-def test_eval_dtype_flag_reaches_the_evaluated_policy():
-    assert exp.parser().parse_args([]).eval_dtype is None
-    assert exp.parser().parse_args(["--eval-dtype", "bfloat16"]).eval_dtype == "bfloat16"
-    preset = dataclasses.replace(exp.tiny(), eval_dtype="bfloat16")
+def _preset(*argv):
+    return exp.preset_from_args(exp.parser().parse_args(["--preset", "tiny", *argv]))
+
+
+def test_sampling_flags_reach_the_evaluated_policy():
+    """--sampler, --dtype, --gelu, ... set the evaluation's SamplingOptions under their own
+    names; the preset's stay where a flag is left out."""
+    assert _preset().eval_sampling == exp.tiny().eval_sampling == SamplingOptions(
+        sampler="ddim", denoising_steps=2)
+    preset = _preset("--dtype", "bfloat16", "--sampler", "ddpm-3", "--attn-impl", "reduce")
+    assert preset.eval_sampling == SamplingOptions(sampler="ddpm", denoising_steps=3,
+                                                   dtype="bfloat16", attn_impl="reduce")
     policy = exp._eval_policy(preset.policy_config("dp_t"), preset)
-    assert policy.config.inference_dtype == "bfloat16"
-    assert policy.config.num_inference_steps == preset.eval_steps
+    assert policy.config.sampling == preset.eval_sampling
     assert exp._sampler_name(exp.tiny()) == "ddim-2"  # float32 keeps the old eval.npz key
+    assert exp._sampler_name(preset) == "ddpm-3 bfloat16 reduce-attention"
 
 
-def test_eval_gelu_flag_reaches_both_diffusion_trunks():
-    assert exp.parser().parse_args([]).eval_gelu is None
-    assert exp.parser().parse_args(["--eval-gelu", "tanh"]).eval_gelu == "tanh"
-    preset = dataclasses.replace(exp.tiny(), eval_gelu="tanh")
+def test_gelu_flag_reaches_both_diffusion_trunks():
+    preset = _preset("--gelu", "tanh")
     for name in ("dp_t", "dp_wavelet"):
         cfg = preset.policy_config(name)
-        assert exp._eval_policy(cfg, preset).config.inference_gelu == "tanh"
+        assert exp._eval_policy(cfg, preset).config.sampling.gelu == "tanh"
         assert exp._sampler_name(preset, cfg) == "ddim-2 tanh-gelu"  # its own eval.npz key
         assert exp._sampler_name(exp.tiny(), cfg) == "ddim-2"
 
@@ -97,3 +106,52 @@ def test_protocol_starts_are_the_original_seeds():
 
     for i in range(3):
         np.testing.assert_allclose(starts[i], pusht.original_seed_state(100_000 + i))
+
+
+def _user_error(argv, capsys):
+    """main(argv)'s exit status and its stderr, which must be one line and no traceback."""
+    with pytest.raises(SystemExit) as e:
+        exp.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    return e.value.code, err
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
+    (["--n-envs", "-1"], "argument --n-envs: must be >= 1, got -1"),
+    (["--steps", "0"], "argument --steps: must be >= 1, got 0"),
+    (["--n-demos", "0"], "argument --n-demos: must be >= 1, got 0"),
+    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number > 0"),
+    (["--seeds", "0"], "argument --seeds: must be >= 1"),
+    (["--eval-seed", "x"], "argument --eval-seed: must be an integer >= 0, got 'x'"),
+    (["--methods", "dp_t,nope"], "argument --methods: unknown 'nope'; choose from dp_t"),
+    (["--sampler", "euler-10"], "argument --sampler: a sampler looks like ddim-10"),
+    (["--dtype", "float16"], "argument --dtype: invalid choice"),
+    (["--eval-dtype", "bfloat16"], "--eval-dtype is retired: now --dtype (CHANGELOG.md)"),
+    (["--sampler", "ddpm-100", "--ddim-eta", "0.5"],
+     "--sampler ddpm-100 --ddim-eta 0.5: ddim_eta=0.5 applies to sampler='ddim' only"),
+    (["--condition-cache"], "--condition-cache: sampling.condition_cache=True needs a DP-T"),
+    (["--sampler", "ddim-101"], "sampling.denoising_steps must be in [1, num_train_timesteps"),
+])
+def test_bad_flags_are_one_line_errors_before_any_work(argv, words, capsys, tmp_path):
+    code, err = _user_error(["--preset", "tiny", "--out", str(tmp_path / "run"), *argv], capsys)
+    assert code == 2 and err.startswith("python -m experiments.pusht: error: ") and words in err
+    assert not (tmp_path / "run").exists()  # refused before the run directory
+
+
+def test_bad_demo_files_are_one_line_errors_naming_the_file(capsys, tmp_path):
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip file at all")
+    code, err = _user_error(["--preset", "tiny", "--out", str(tmp_path / "run"), "--data",
+                             str(garbage)], capsys)
+    assert code == 2 and f"--data {garbage}:" in err and "collect" in err
+    code, err = _user_error(["--preset", "tiny", "--out", str(tmp_path / "run"), "--zarr",
+                             str(tmp_path / "missing.zarr")], capsys)
+    assert code == 2 and f"--zarr {tmp_path / 'missing.zarr'}:" in err
+    few = _demo_file(tmp_path / "two.npz")  # 2 episodes, the tiny preset asks for 2: fine
+    code, err = _user_error(["--preset", "tiny", "--n-demos", "5", "--out",
+                             str(tmp_path / "run"), "--data", str(few)], capsys)
+    assert code == 2 and "holds 2 demos, fewer than the 5 asked for" in err
+    code, err = _user_error(["collect", "--preset", "tiny", "--data", str(few)], capsys)
+    assert code == 2 and f"--data {few} exists; choose another --data" in err
