@@ -248,7 +248,9 @@ def load_or_collect(
 ) -> wdata.EpisodeDataset:
     """Demo dataset at `path` (first `n_demos` episodes); collected and saved when missing."""
     if path.exists():
-        ds = wdata.load_npz(path)
+        with cli.user_errors(f"--data {path}", "pass a demo .npz written by `python -m "
+                             "experiments.kitchen collect`, or a new --data path to collect"):
+            ds = wdata.load_npz(path)
         if ds.n_episodes < n_demos:
             raise SystemExit(f"{path} holds {ds.n_episodes} demos, fewer than the {n_demos} "
                              "asked for; delete it or pass --n-demos")
@@ -401,13 +403,11 @@ def make_tables(
 
 
 def _preset(args: argparse.Namespace) -> KitchenPreset:
+    """The `--preset` with `--n-demos` (`--steps` goes to `train_config`; the parser checks
+    both)."""
     preset = PRESETS[args.preset]()
     if args.n_demos is not None:
-        if args.n_demos < 1:
-            raise SystemExit(f"--n-demos must be >= 1, got {args.n_demos}")
         preset = dataclasses.replace(preset, n_demos=args.n_demos)
-    if args.steps is not None and args.steps < 1:
-        raise SystemExit(f"--steps must be >= 1, got {args.steps}")
     return preset
 
 
@@ -429,9 +429,7 @@ def run(args: argparse.Namespace) -> Path:
     preset = _preset(args)
     methods = _methods(args)
     seeds = list(range(cli.check_seeds(args.seeds)))
-    n_envs = args.n_envs or preset.n_eval_envs
-    if n_envs < 1:
-        raise SystemExit(f"--n-envs must be >= 1, got {n_envs}")
+    n_envs = preset.n_eval_envs if args.n_envs is None else args.n_envs
     run_dir = rundir.make_run_dir("kitchen", preset.name, out=args.out, resume=args.resume)
     print(f"run directory: {run_dir}", flush=True)
     data_path = Path(args.data) if args.data else default_data_path(preset.n_demos,
@@ -570,16 +568,18 @@ def plot_results(run_dir: Path, results: dict, orders_by: dict, orders_demo: Any
 
 def parser() -> argparse.ArgumentParser:
     """CLI flags (shared ones from experiments.cli)."""
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m experiments.kitchen", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS))],
+        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS),
+                                   methods=list(METHOD_NAMES),
+                                   default_methods=MAIN_METHODS)],
         epilog="presets: quick = 2-core CPU in minutes (tiny trunks, 100 demos, 300 steps, 64 "
                "envs); paper = the paper's hyperparameters on a GPU (566 demos, 1,000 envs, "
                "resumable); tiny = seconds-scale smoke test used by the tests. methods: "
                + ", ".join(f"{k} ({v})" for k, v in METHOD_NAMES.items())
                + f"; default {','.join(MAIN_METHODS)}, --ablation adds "
-               + ",".join(ABLATION_METHODS),
+               + ",".join(ABLATION_METHODS) + ". " + cli.EPILOG,
     )
     cli.add_demo_flags(
         p, demos="scripted", default_data=f"runs/kitchen/demos/expert-{EXPERT_TAG}-<n>-seed<k>.npz",
@@ -595,15 +595,21 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of `python -m experiments.kitchen`."""
-    args = parser().parse_args(argv)
-    if args.command == "collect":
-        preset = _preset(args)
-        cli.collect_command(
-            args.data, f"kitchen_expert_{preset.n_demos}.npz", lambda path: load_or_collect(
-                path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
-        return
-    run(args)
+    """Entry point of `python -m experiments.kitchen`: a user error (bad flag or file) is one
+    line and exit status 2."""
+    p = parser()
+    args = p.parse_args(argv)
+
+    def go() -> None:
+        if args.command == "collect":
+            preset = _preset(args)
+            cli.collect_command(
+                args.data, f"kitchen_expert_{preset.n_demos}.npz", lambda path: load_or_collect(
+                    path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
+            return
+        run(args)
+
+    cli.user_errors_exit(p.prog, go)
 
 
 if __name__ == "__main__":

@@ -98,8 +98,32 @@ def test_presets_and_ablation_configs():
         X.ablation_config(wav, "bet")
     with pytest.raises(TypeError, match="WaveletConfig"):
         X.ablation_config(p.policy_config("bet"), "wavelet_haar")
-    with pytest.raises(SystemExit, match="unknown"):
-        X.main(["--methods", "bet,nope", "--preset", "tiny"])
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["--methods", "bet,nope"], "argument --methods: unknown 'nope'; choose from bet, vqbet"),
+    (["--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
+    (["--steps", "0"], "argument --steps: must be >= 1, got 0"),
+    (["--n-demos", "0"], "argument --n-demos: must be >= 1, got 0"),
+    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number > 0"),
+    (["--data-seed", "-3"], "argument --data-seed: must be >= 0, got -3"),
+])
+def test_bad_flags_are_one_line_errors(argv, words, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        X.main(["--preset", "tiny", "--out", str(tmp_path / "run"), *argv])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("python -m experiments.kitchen: error: ") and words in err
+
+
+def test_a_bad_demo_file_is_a_one_line_error_naming_it(capsys, tmp_path):
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(np.random.default_rng(0).bytes(64))
+    with pytest.raises(SystemExit) as e:
+        X.main(["--preset", "tiny", "--out", str(tmp_path / "run"), "--data", str(garbage)])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1
+    assert f"--data {garbage}: cannot read dataset file" in err and "collect" in err
 
 
 def dataclass_equal_except(a, b, field):
