@@ -13,8 +13,7 @@ Action (3): end-effector velocity command in [-1, 1] (scaled by `max_speed` m/s)
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -25,12 +24,18 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from wpjax.stats import KITCHEN_LETTERS, KITCHEN_TASKS, sequence_entropy
+# The relay-kitchen tasks (index = task id), BeT's one-letter codes and the task-order
+# metrics live in envs/kitchen_tasks.py; these names stay importable from here.
+from envs import kitchen_tasks
+from envs.kitchen_tasks import (  # noqa: F401 - re-exported for `K.TASKS`, `K.order_string`, ...
+    N_TASKS,
+    TASK_LETTERS,
+    TASKS,
+    order_string,
+    task_sequence_entropy,
+)
+from wpjax.evaluate import EvalSpec
 
-# The relay-kitchen tasks (index = task id) and BeT's one-letter codes, shared with the metrics.
-TASKS: tuple[str, ...] = KITCHEN_TASKS
-TASK_LETTERS: str = KITCHEN_LETTERS  # one letter per task id, for task-order strings
-N_TASKS: int = 7
 N_OBJ: int = 8  # object joints
 EE_RADIUS: float = 0.035
 OBJ_NAMES: tuple[str, ...] = (
@@ -263,6 +268,13 @@ class KitchenEnv(Env):
     def backend(self) -> str:
         return "mjx"
 
+    @property
+    def eval_spec(self) -> EvalSpec:
+        """What evaluation needs (`wpjax.evaluate`): `config.episode_length` steps, no
+        success key, the final task order and count, the kitchen's metrics
+        (`envs.kitchen_tasks.eval_spec`)."""
+        return kitchen_tasks.eval_spec(self.config.episode_length)
+
     def init_data(self, ee_pos: jax.Array, obj_qpos: jax.Array) -> mjx.Data:
         """Physics state at rest from (3,) ee position and (8,) object joints."""
         qpos = jnp.concatenate([ee_pos, obj_qpos]).astype(jnp.float32)
@@ -342,23 +354,3 @@ class KitchenEnv(Env):
             metrics=metrics,
             info=info,
         )
-
-
-def order_string(order: Iterable[int]) -> str:
-    """Task ids in completion order (-1 = none) -> letter string, e.g. [5, 6, -1] -> 'mk'."""
-    return "".join(TASK_LETTERS[int(i)] for i in order if int(i) >= 0)
-
-
-def task_sequence_entropy(sequences: Iterable, *, base: float = math.e) -> float:
-    """Entropy of the empirical distribution of completed-task-order strings (default nats).
-
-    `sequences`: iterable of strings, or of int id sequences (-1 padded); base e gives nats.
-    The papers' kitchen numbers (demos 2.96, BeT 2.506, ...) are in BITS (BeT's
-    `compute_task_entropy` uses log2): pass `base=2` to compare with them.
-    """
-    keys = [s if isinstance(s, str) else order_string(s) for s in sequences]
-    if not keys:
-        raise ValueError("sequences must hold at least one sequence, got none")
-    if base <= 0 or base == 1:
-        raise ValueError(f"base must be > 0 and != 1, got {base}")
-    return sequence_entropy(keys, base=base)

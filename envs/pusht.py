@@ -32,6 +32,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from wpjax import linalg as wlinalg
+from wpjax.evaluate import EvalSpec
 
 # ----------------------------------------------------------------------------- constants
 WINDOW = 512.0
@@ -346,6 +347,14 @@ class PushT(Env):
     @property
     def backend(self) -> str:
         return "mjx"
+
+    @property
+    def eval_spec(self) -> EvalSpec:
+        """What evaluation needs (`wpjax.evaluate`): episodes of `max_steps`, info "success"
+        (coverage > 0.95), the final max coverage, and DP's metrics: score = mean over
+        episodes of the max reward (clip(coverage / 0.95, 0, 1)), success rate."""
+        return EvalSpec(episode_length=self.max_steps, success_key="success",
+                        final_info_keys=("max_coverage",))
 
     def reset(self, rng: jax.Array) -> State:
         """Random start as the original (agent 50..449, block 100..399, angle N(0,1) 2pi - pi)."""

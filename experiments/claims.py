@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from envs import kitchen_tasks
 from wpjax import stats
 
 NON_INFERIORITY_MARGIN = 0.05
@@ -268,6 +269,6 @@ def kitchen_outcomes(task_order: Any) -> dict[str, np.ndarray]:
         raise ValueError(f"task_order must have shape (n_seeds, n_rollouts, max_tasks), got "
                          f"{a.shape}")
     ind = stats.at_least((a >= 0).sum(-1))
-    seqs = np.asarray(stats.task_sequences(a.reshape(-1, a.shape[-1])), dtype=object)
+    seqs = np.asarray(kitchen_tasks.task_sequences(a.reshape(-1, a.shape[-1])), dtype=object)
     codes = np.unique(seqs.astype(str), return_inverse=True)[1].reshape(a.shape[:2])
     return {**{f"T{n}": v for n, v in ind.items()}, "entropy_bits": codes.astype(np.int64)}

@@ -217,3 +217,49 @@ def test_init_state_and_errors():
     with pytest.raises(TypeError, match="unexpected keyword"):  # a misspelt option is named
         evaluate.rollout(env, pol, _point_params(), n_envs=2, key=jax.random.key(0),
                          info_key=("dist",))
+
+
+class GoalEnv(PointEnv):
+    """PointEnv that says what its evaluation needs: 7-step episodes, success under "near",
+    the final distance, its own metric."""
+
+    max_steps = 30  # the spec wins over the attribute
+
+    @property
+    def eval_spec(self):
+        def metrics(rec):
+            return {"final_dist": jnp.mean(rec.final_info["dist"], axis=-1),
+                    **evaluate.reward_metrics(rec)}
+
+        return evaluate.EvalSpec(episode_length=7, success_key="near",
+                                 final_info_keys=("dist",), metrics=metrics)
+
+    def reset(self, rng):
+        s = super().reset(rng)
+        return s.replace(info={**s.info, "near": s.info["dist"] < 0.5})
+
+    def step(self, state, action):
+        s = super().step(state, action)
+        return s.replace(info={**s.info, "near": s.info["dist"] < 0.5})
+
+
+def test_rollout_defaults_come_from_the_envs_eval_spec():
+    """`rollout_seeds(env, policy, params, n_envs=..., key=...)` evaluates as the env's
+    eval_spec says (episode length, success key, final info), an explicit option wins, and
+    the spec's metrics read the records."""
+    env, pol = GoalEnv(), GainPolicy()
+    params = _point_params(2)
+    rec = evaluate.rollout_seeds(env, pol, params, n_envs=3, key=jax.random.key(1))
+    assert np.all(np.asarray(rec.length) == 7) and set(rec.final_info) == {"dist"}
+    near = evaluate.rollout_seeds(env, pol, params, n_envs=3, key=jax.random.key(1),
+                                  success_key="success", final_info_keys=(), max_steps=5)
+    assert np.all(np.asarray(near.length) == 5) and near.final_info == {}
+    assert np.asarray(rec.success).mean() > np.asarray(near.success).mean()  # 'near' is easier
+    m = env.eval_spec.metrics(rec)
+    assert set(m) == {"final_dist", "score", "success"} and m["score"].shape == (2,)
+    np.testing.assert_allclose(m["success"], np.asarray(rec.success).mean(axis=1))
+    # an env without a spec keeps the old defaults: its max_steps, "success", no final info
+    plain = evaluate.rollout(PointEnv(), pol, _point_params(), n_envs=2, key=jax.random.key(0))
+    assert int(plain.length[0]) == PointEnv.max_steps and plain.final_info == {}
+    with pytest.raises(ValueError, match="episode_length must be an int >= 1"):
+        evaluate.EvalSpec(episode_length=0)

@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 
+from envs import kitchen_tasks
 from experiments import bundle as B
 from experiments import claims as C
 from experiments import report as R
@@ -79,7 +80,7 @@ def test_outcome_helpers_match_the_experiments_metrics():
             orders[s, j, :n] = rng.permutation(7)[:n]
     out = C.kitchen_outcomes(orders)
     for s in range(2):
-        km = stats.kitchen_metrics(orders[s])
+        km = kitchen_tasks.task_metrics(orders[s])
         for n in range(1, 6):
             assert out[f"T{n}"][s].mean() == km[f"P{n}"]
         ent = stats.per_seed_statistic(out["entropy_bits"], statistic="entropy")[s]

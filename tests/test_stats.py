@@ -57,8 +57,9 @@ def test_p_at_least():
 
 def test_task_sequences_and_entropy_exact():
     ids = np.array([[0, 1, 2, 3], [0, 1, 2, 3], [5, 6, 0, -1], [-1, -1, -1, -1]])
-    seqs = stats.task_sequences(ids)
+    seqs = stats.task_sequences(ids, letters="btlshmk")
     assert seqs == ["btls", "btls", "mkb", ""]
+    assert stats.task_sequences(ids[2:3]) == ["<5>-<6>-<0>"]  # no letters: id tokens
     # distribution {1/2, 1/4, 1/4}: H = 1.5 bits = 1.5 ln 2 nats
     assert abs(stats.sequence_entropy(seqs, base=2) - 1.5) < 1e-12
     assert abs(stats.sequence_entropy(seqs) - 1.5 * math.log(2)) < 1e-12
@@ -70,10 +71,7 @@ def test_task_sequences_and_entropy_exact():
     assert abs(stats.sequence_entropy(orders, base=stats.BET_ENTROPY_BASE) - math.log2(24)) < 1e-12
     assert stats.sequence_entropy(["a"] * 5) == 0.0
     assert stats.top_sequences(seqs, 2) == [("btls", 2), ("", 1)]
-    assert stats.task_sequences([[9, 0]]) == ["<9>-b"]
-    km = stats.kitchen_metrics(ids)
-    assert km["P4"] == 0.5 and km["P3"] == 0.75 and km["P1"] == 0.75 and km["P5"] == 0.0
-    assert abs(km["entropy_bits"] - 1.5) < 1e-12 and km["n_sequences"] == 3
+    assert stats.task_sequences([[9, 0]], letters="btlshmk") == ["<9>-b"]
 
 
 def test_normalized_mode_entropy():

@@ -15,6 +15,12 @@ info traces / final info values the caller asks for by key. `make_rollout` build
 program once; `rollout` and `rollout_seeds` (the same program vmapped over a leading seed axis
 of the parameters) build it for one call. A caller that evaluates the same settings many
 times keeps `make_rollout`'s function: each call of `rollout` compiles anew.
+
+An env says what its evaluation needs through `env.eval_spec` (an `EvalSpec`: episode length,
+success key, the final-state info its metrics read, and the metrics): `max_steps`,
+`success_key` and `final_info_keys` default to it, so that
+`rollout_seeds(env, policy, params, n_envs=..., key=...)` evaluates any of our envs as its
+task is scored, and `env.eval_spec.metrics(records)` gives that score.
 """
 
 from __future__ import annotations
@@ -73,6 +79,61 @@ class Records:
         }
 
 
+def reward_metrics(records: Records) -> dict[str, jax.Array]:
+    """{'score': mean over the last (env) axis of each episode's max reward, 'success': the
+    success rate over it}, each of the records' leading shape without that axis (jittable)."""
+    return {"score": jnp.mean(records.max_reward, axis=-1),
+            "success": jnp.mean(records.success.astype(jnp.float32), axis=-1)}
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSpec:
+    """What evaluating a policy on an env needs from the env (`env.eval_spec`).
+
+    Fields:
+      episode_length:  control steps of one episode (the rollouts' default `max_steps`).
+      success_key:     the `state.info` key that is true while an episode has succeeded
+                       (None: the env's episodes have no success; `Records.success` is then
+                       all false).
+      final_info_keys: `state.info` keys of the final states its metrics read.
+      metrics:         Records (leading axes (..., n_envs)) -> {name: (...) array}: the env's
+                       metrics over the env axis, jittable (default `reward_metrics`).
+    """
+
+    episode_length: int
+    success_key: str | None = "success"
+    final_info_keys: tuple[str, ...] = ()
+    metrics: Callable[[Records], dict[str, jax.Array]] = reward_metrics
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.episode_length, int | np.integer) or self.episode_length < 1:
+            raise ValueError(f"episode_length must be an int >= 1, got {self.episode_length!r}")
+        if not isinstance(self.final_info_keys, tuple):
+            raise TypeError(f"final_info_keys must be a tuple of str, got "
+                            f"{type(self.final_info_keys).__name__}")
+
+
+class _FromEnv:
+    """The default of an option that the env's `eval_spec` gives (`FROM_ENV`)."""
+
+    def __repr__(self) -> str:
+        return "FROM_ENV"
+
+
+FROM_ENV: Any = _FromEnv()
+"""`make_rollout`'s default for `success_key` and `final_info_keys`: the env's `eval_spec`'s
+(without one: "success" and ())."""
+
+
+def eval_spec(env: Any) -> EvalSpec | None:
+    """`env.eval_spec` (an `EvalSpec`), or None for an env that has none."""
+    spec = getattr(env, "eval_spec", None)
+    if spec is not None and not isinstance(spec, EvalSpec):
+        raise TypeError(f"env.eval_spec must be a wpjax.evaluate.EvalSpec, got "
+                        f"{type(spec).__name__}")
+    return spec
+
+
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
     """Static settings of one compiled rollout program (see `make_rollout`)."""
@@ -102,12 +163,16 @@ def _check_policy(policy: Any) -> tuple[int, int]:
 
 def _resolve_max_steps(env: Any, max_steps: int | None) -> int:
     if max_steps is None:
+        spec = eval_spec(env)
+        if spec is not None:
+            return int(spec.episode_length)
         for attr in ("max_steps", "episode_length"):
             v = getattr(env, attr, None)
             if isinstance(v, int | np.integer) and v > 0:
                 return int(v)
         raise ValueError(
-            "max_steps must be given (env has no positive int attribute max_steps/episode_length)"
+            "max_steps must be given (the env has no eval_spec and no positive int attribute "
+            "max_steps / episode_length)"
         )
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -276,8 +341,8 @@ def make_rollout(
     n_envs: int,
     max_steps: int | None = None,
     info_keys: Sequence[str] = (),
-    final_info_keys: Sequence[str] = (),
-    success_key: str | None = "success",
+    final_info_keys: Sequence[str] = FROM_ENV,
+    success_key: str | None = FROM_ENV,
     record_states: int = 0,
     record_fn: Callable[[Any], PyTree] | None = None,
     n_seeds: int | None = None,
@@ -287,6 +352,9 @@ def make_rollout(
 ) -> Callable[..., Records]:
     """Jitted `(params, key, init_state=None) -> Records`; params (n_seeds, ...) if n_seeds.
 
+    `max_steps`, `success_key` and `final_info_keys` default to the env's `eval_spec` (its
+    episode length, success key and the final-state keys its metrics read; an env without
+    one: its `max_steps` / `episode_length` attribute, "success" and ()).
     `init_state`: optional batched brax State (n_envs leading) to start from instead of reset
     (e.g. a fixed set of test starts). With `n_seeds`, params and init_state-free keys carry a
     leading seed axis: `key` is split into one key per seed. With `mesh`, the env axis is sharded
@@ -305,6 +373,11 @@ def make_rollout(
             )
         if seed_axis is not None and seed_axis not in mesh.shape:
             raise ValueError(f"seed_axis {seed_axis!r} is not an axis of mesh {dict(mesh.shape)}")
+    spec = eval_spec(env)
+    if success_key is FROM_ENV:
+        success_key = spec.success_key if spec is not None else "success"
+    if final_info_keys is FROM_ENV:
+        final_info_keys = spec.final_info_keys if spec is not None else ()
     cfg = RolloutConfig(
         n_envs=int(n_envs),
         max_steps=_resolve_max_steps(env, max_steps),
@@ -351,10 +424,12 @@ def rollout(
     """Evaluate `policy` with `params` once -> Records with (n_envs,) fields.
 
     `options` are `make_rollout`'s keywords (`n_envs` is required; `max_steps`, `info_keys`,
-    `final_info_keys`, `success_key`, `record_states`, `record_fn`, `mesh`, `env_axis`): the
-    same as `make_rollout(env, policy, **options)(params, key, init_state)`, which compiles
-    the program for this call. A caller that evaluates the same settings more than once keeps
-    `make_rollout`'s function and calls it instead. Same key, same numbers.
+    `final_info_keys`, `success_key`, `record_states`, `record_fn`, `mesh`, `env_axis`; the
+    env's `eval_spec` gives the defaults of `max_steps`, `success_key` and
+    `final_info_keys`): the same as `make_rollout(env, policy, **options)(params, key,
+    init_state)`, which compiles the program for this call. A caller that evaluates the same
+    settings more than once keeps `make_rollout`'s function and calls it instead. Same key,
+    same numbers.
     """
     given = [k for k in _SEED_OPTIONS if k in options]
     if given:

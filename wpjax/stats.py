@@ -38,20 +38,6 @@ import numpy as np
 BET_ENTROPY_BASE = 2.0
 """Log base of BeT's task-sequence entropy (np.log2): use it to compare with the papers' 2.96."""
 
-KITCHEN_TASKS = (
-    "bottom burner",
-    "top burner",
-    "light switch",
-    "slide cabinet",
-    "hinge cabinet",
-    "microwave",
-    "kettle",
-)
-"""Franka-kitchen task order of BeT's `tasks_to_complete` (index -> task)."""
-
-KITCHEN_LETTERS = "btlshmk"
-"""BeT's one-letter codes for KITCHEN_TASKS (index -> letter)."""
-
 
 def _as_np(name: str, x: Any) -> np.ndarray:
     try:
@@ -141,12 +127,13 @@ def p_at_least(n_done: Any, ns: Sequence[int] = (1, 2, 3, 4, 5)) -> dict[int, fl
 
 
 def task_sequences(
-    ordered_tasks: Any, *, letters: str | Sequence[str] | None = KITCHEN_LETTERS
+    ordered_tasks: Any, *, letters: str | Sequence[str] | None = None
 ) -> list[str]:
     """(n_episodes, max_tasks) int task ids in completion order, padded with -1 -> strings.
 
-    Each id i >= 0 becomes `letters[i]` (BeT's 'btlshmk' by default; ids beyond it, or
-    letters=None, become '<i>' tokens joined by '-'). Also accepts a list of lists of task
+    Each id i >= 0 becomes `letters[i]` (e.g. the kitchen's 'btlshmk',
+    `envs.kitchen_tasks.TASK_LETTERS`); ids beyond it, or all with letters=None, become
+    '<i>' tokens joined by '-'. Also accepts a list of lists of task
     names/ids. Negative ids (padding) are dropped, so a rollout with no task gives ''.
     """
     if isinstance(ordered_tasks, np.ndarray | jax.Array):
@@ -236,23 +223,6 @@ def normalized_mode_entropy(
     if c.shape != s.shape:
         raise ValueError(f"contexts must have shape {s.shape}, got {c.shape}")
     return float(np.mean([one(c == u) for u in np.unique(c)]))
-
-
-def kitchen_metrics(
-    ordered_tasks: Any, *, ns: Sequence[int] = (1, 2, 3, 4, 5)
-) -> dict[str, float]:
-    """(n_episodes, max_tasks) padded task ids -> {'P1'..'P5', 'entropy_bits', 'entropy_nats', ...}.
-
-    Both log bases are returned so no table can mix them: BeT's 2.96 is `entropy_bits`.
-    """
-    seqs = task_sequences(ordered_tasks)
-    a = np.asarray(ordered_tasks)
-    n_done = (a >= 0).sum(axis=-1)
-    out = {f"P{n}": v for n, v in p_at_least(n_done, ns).items()}
-    out["entropy_bits"] = sequence_entropy(seqs, base=2.0)
-    out["entropy_nats"] = sequence_entropy(seqs)
-    out["n_sequences"] = float(len(set(seqs)))
-    return out
 
 
 # ----------------------------------------------------------------------------- decisions
