@@ -36,7 +36,8 @@ import jax
 import numpy as np
 
 from envs import kitchen as K
-from envs import kitchen_expert
+from envs import kitchen_expert, kitchen_tasks
+from envs.kitchen_tasks import order_counts
 from experiments import cli, plots, rundir
 from experiments.tables import Cell, Table
 from wpjax import data as wdata
@@ -290,33 +291,20 @@ def n_train_windows(policy: Any, train: TrainConfig, ds: wdata.EpisodeDataset) -
 
 
 def seed_metrics(orders: np.ndarray) -> dict[str, np.ndarray]:
-    """(n_seeds, n_envs, max_tasks) -1-padded task ids -> {T1..T5, bits, nats, distinct}: (S,)."""
-    a = np.asarray(orders)
-    if a.ndim != 3:
-        raise ValueError(f"orders must have shape (n_seeds, n_envs, max_tasks), got {a.shape}")
-    per = [stats.kitchen_metrics(a[s]) for s in range(a.shape[0])]
-    out = {f"T{n}": np.array([m[f"P{n}"] for m in per]) for n in range(1, 6)}
-    out[ENT_COL] = np.array([m["entropy_bits"] for m in per])
-    out[NATS_COL] = np.array([m["entropy_nats"] for m in per])
-    out[DISTINCT_COL] = np.array([m["n_sequences"] for m in per])
-    return out
-
-
-def order_counts(orders: np.ndarray) -> list[tuple[str, int]]:
-    """(..., max_tasks) padded ids -> all (order string, count), pooled, most frequent first."""
-    a = np.asarray(orders)
-    seqs = stats.task_sequences(a.reshape(-1, a.shape[-1]))
-    return stats.top_sequences(seqs, k=len(set(seqs)))
+    """(n_seeds, n_envs, max_tasks) -1-padded task ids -> the tables' columns per seed
+    (T1..T5, bits, nats, distinct), each (S,): `envs.kitchen_tasks.seed_metrics`."""
+    m = kitchen_tasks.seed_metrics(orders)
+    return {**{c: m[c] for c in T_COLS}, ENT_COL: m["entropy_bits"],
+            NATS_COL: m["entropy_nats"], DISTINCT_COL: m["n_sequences"]}
 
 
 def evaluate_method(env: K.KitchenEnv, policy: Any, params: Any, *, n_envs: int,
                     key: jax.Array) -> np.ndarray:
-    """Roll out seed-stacked `params` on `n_envs` envs per seed -> task orders (S, n_envs, 7)."""
+    """Roll out seed-stacked `params` on `n_envs` envs per seed -> task orders (S, n_envs, 7)
+    (episode length, keys and success as the env's `eval_spec` says)."""
     from wpjax.evaluate import rollout_seeds
 
-    rec = rollout_seeds(env, policy, params, n_envs=n_envs, key=key,
-                        max_steps=env.config.episode_length,
-                        final_info_keys=("task_order", "n_done"), success_key=None)
+    rec = rollout_seeds(env, policy, params, n_envs=n_envs, key=key)
     rec = jax.device_get(rec)
     orders = np.asarray(rec.final_info["task_order"], np.int32)
     n_done = np.asarray(rec.final_info["n_done"])
