@@ -204,9 +204,9 @@ def add_demo_flags(
     p.add_argument("--data-seed", type=nonneg_int, default=0, help=f"seed of the {demos} demos")
     p.add_argument("--eval-seed", type=nonneg_int, default=0, help=eval_seed_help)
     p.add_argument("--steps", type=positive_int, default=None, help=steps_help)
-    p.add_argument("--max-seconds", type=positive_float, default=None, dest="max_seconds",
-                   help="wall-clock budget in seconds: checkpoint and stop before it (continue "
-                        "with --resume --out DIR)")
+    p.add_argument("--max-seconds", type=nonneg_float, default=None, dest="max_seconds",
+                   help="wall-clock budget in seconds: checkpoint and stop before it (0: after "
+                        "the first checkpoint; continue with --resume --out DIR)")
 
 
 def collect_command(data: Path | None, default_name: str, write: Callable[[Path], Any]) -> Path:

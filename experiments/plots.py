@@ -141,9 +141,41 @@ def plot_top_sequences(
 
 
 def plot_sweep(
-    labels: Sequence[str], means: Sequence[float], stds: Sequence[float], path: str | os.PathLike,
-    *, ylabel: str = "", title: str = "",
+    labels: Sequence[str],
+    series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+    path: str | os.PathLike,
+    *,
+    title: str = "",
 ) -> Path:
-    """One bar per sweep configuration (mean ± std over seeds)."""
-    return plot_bars(list(labels), {ylabel or "value": (means, stds)}, path, ylabel=ylabel,
-                     title=title)
+    """One panel per metric ({metric: (means, stds) per configuration}), one horizontal bar
+    (mean ± std over seeds) per configuration. The bars are named #1, #2, ... and a key under
+    the panels gives each number's full configuration label (wrapped), so that long labels
+    stay readable however many configurations there are."""
+    import textwrap
+
+    plt = pyplot()
+    n, metrics = len(labels), list(series)
+    ids = [f"#{i + 1}" for i in range(n)]
+    key = [textwrap.fill(f"{i}  {label}", width=96, subsequent_indent="      ")
+           for i, label in zip(ids, labels)]
+    key_lines = sum(k.count("\n") + 1 for k in key)
+    width = max(6.0, 3.2 * len(metrics))
+    bars_h = 0.32 * n + 1.2
+    key_h = 0.19 * key_lines + 0.3
+    fig = plt.figure(figsize=(width, bars_h + key_h))
+    grid = fig.add_gridspec(2, max(len(metrics), 1), height_ratios=[bars_h, key_h])
+    y = np.arange(n)[::-1]  # #1 on top
+    for j, metric in enumerate(metrics):
+        ax = fig.add_subplot(grid[0, j])
+        means, stds = series[metric]
+        ax.barh(y, means, xerr=stds, capsize=3, color=f"C{j % 10}")
+        ax.set_yticks(y, ids if j == 0 else [""] * n)
+        ax.set_xlabel(metric)
+        ax.grid(axis="x", alpha=0.3)
+    legend = fig.add_subplot(grid[1, :])
+    legend.axis("off")
+    legend.text(0.0, 1.0, "\n".join(key), va="top", ha="left", family="monospace",
+                fontsize=8, transform=legend.transAxes)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)

@@ -4,6 +4,8 @@
         --grid train.lr=3e-3,1e-2 --grid policy.alpha=0,1e-3 --separate policy.width=16,32
     python -m experiments.sweep --target pusht --data demos.npz --method diffusion \
         --grid train.lr=1e-4,3e-4 --seeds 3 --preset paper
+    python -m experiments.sweep --target kitchen --data kitchen_demos.npz --method bet \
+        --policy-preset quick_wavelet --grid train.lr=3e-4,1e-3 --steps 300
 
 `--grid NAME=v1,v2,...` axes are *shape-preserving* (learning rate, alpha, beta, temperature,
 dropout, ...): their cartesian product x seeds becomes one leading "sweep" axis that is vmapped
@@ -13,8 +15,10 @@ value cannot be traced (Python control flow on it, e.g. flax Dropout's `rate == 
 detected with `jax.eval_shape` before compiling and moved to the separate axes (with a note).
 
 Names are dotted paths into the configs: `train.<field>` -> `wpjax.train.TrainConfig`,
-`policy.<field>[.<subfield>]` -> the policy config (nested frozen dataclasses are replaced
-recursively), `eval.<field>` -> target-specific evaluation settings.
+`policy.<field>[.<subfield>]` -> the policy config of the target (nested frozen dataclasses
+are replaced recursively, e.g. `policy.sampling.denoising_steps` of a diffusion policy or
+`policy.trunk.n_layer`); `--help` lists the names. A name that no config has is a one-line
+error before anything runs.
 
 Scale-out: the sweep axis is sharded over a (sweep, env) mesh of all devices
 (`sharding.sweep_env_mesh`: sweep axis = gcd(n_points, n_devices), env axis the rest, so a
@@ -24,12 +28,21 @@ small sweep still uses every device by splitting the parallel envs); the padded 
 JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID or an auto-detected cluster).
 
 Each point runs: `init_state` (wpjax.train.make_train) -> `--chunks` x `train_chunk(steps /
-chunks)` -> `wpjax.evaluate` rollout on `--n-envs` parallel envs with the trained (EMA) params.
-Outputs in the run directory: results.json/.csv (one row per point), sweep.md/.csv/.json (mean
-± std over seeds per configuration), sweep.png (score per configuration), run_info.json.
-Targets: `toy` (a 1-D reach env + scripted demos + a small MLP policy defined here, CPU
-seconds; exercises the real train engine and evaluator) and `pusht` (envs.pusht.PushT, a
-dataset in our .npz format or DP's zarr, and `wpjax.algos.make_policy(--method, ...)`).
+chunks)` -> `wpjax.evaluate` rollout on `--n-envs` parallel envs with the trained (EMA)
+params, scored by the env's own metrics (`env.eval_spec.metrics`). Outputs in the run
+directory: results.json/.csv (one row per point), sweep.md/.csv/.json (mean ± std over seeds
+per configuration), sweep.png (each metric per configuration; bars numbered, the key under
+them), run_info.json.
+Targets (`--target`):
+- `toy`: a 1-D reach env + scripted demos + a small MLP policy defined here (CPU seconds;
+  exercises the real train engine and evaluator); metrics score, success.
+- `pusht`: envs.pusht.PushT, demos in our .npz format or DP's zarr (`--data`), and
+  `wpjax.algos.make_policy(--method, ...)` (default diffusion); metrics score (mean max
+  coverage score), success.
+- `kitchen`: envs.kitchen.KitchenEnv, our kitchen demos (`--data`, from `python -m
+  experiments.kitchen collect`), a BeT-family `--method` (bet, the default, with the MinGPT or,
+  via `--policy-preset quick_wavelet` / `kitchen_wavelet`, the wavelet trunk; or vqbet);
+  metrics T1..T5 (P(at least N tasks)) and the task-order entropy in bits.
 """
 
 from __future__ import annotations
@@ -37,6 +50,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import textwrap
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -193,7 +207,9 @@ def _engine_problem(
     max_steps: int | None,
     mesh: Any,
 ) -> Problem:
-    """Problem on the real engine: make_train(policy, train_cfg, dataset) + evaluate.rollout."""
+    """Problem on the real engine: make_train(policy, train_cfg, dataset) + evaluate.rollout,
+    scored by `env.eval_spec.metrics` (score and success for an env without a spec) and the
+    mean episode length."""
     from wpjax import evaluate as wevaluate
     from wpjax import train as wtrain
 
@@ -216,11 +232,9 @@ def _engine_problem(
         run = wevaluate.make_rollout(env, policy, n_envs=n_envs, max_steps=max_steps, mesh=mesh,
                                      env_axis="env")
         rec = run(trainer.eval_params(state), key)
-        return {
-            "score": jnp.mean(rec.max_reward),
-            "success": jnp.mean(rec.success.astype(jnp.float32)),
-            "length": jnp.mean(rec.length.astype(jnp.float32)),
-        }
+        spec = wevaluate.eval_spec(env)
+        metrics = (wevaluate.reward_metrics if spec is None else spec.metrics)(rec)
+        return {**metrics, "length": jnp.mean(rec.length.astype(jnp.float32))}
 
     return Problem(init, chunk, evaluate)
 
@@ -308,43 +322,91 @@ def toy_policy(cfg: ToyPolicyConfig) -> Any:
                   action_horizon=ha, window=to + ha - 1, use_ema=False, config=cfg)
 
 
-def build_target(args: argparse.Namespace, static: Mapping[str, Any], mesh: Any) -> Problem:
-    """Problem for one program of the chosen --target."""
+TARGETS = ("toy", "pusht", "kitchen")
+# --method choices and default per target (toy trains its own MLP policy: no --method)
+TARGET_METHODS = {"pusht": (("diffusion", "ibc", "bet", "vqbet"), "diffusion"),
+                  "kitchen": (("bet", "vqbet"), "bet")}
+# the metrics each target's evaluation reports (its env's eval_spec), in table order
+TARGET_METRICS = {"toy": ("score", "success"), "pusht": ("score", "success"),
+                  "kitchen": ("T1", "T2", "T3", "T4", "T5", "entropy_bits")}
+
+
+def _method(args: argparse.Namespace) -> str | None:
+    """The --method of a target that takes one (its default when not given)."""
+    if args.target not in TARGET_METHODS:
+        return None
+    return args.method or TARGET_METHODS[args.target][1]
+
+
+def base_configs(args: argparse.Namespace) -> dict[str, Any]:
+    """{'train': TrainConfig, 'policy': policy config} of --target before any sweep axis:
+    toy: its MLP policy; pusht / kitchen: the --method's `--policy-preset` (default its quick
+    preset for --preset quick, else the paper's: diffusion.pusht, bet.kitchen, ...)."""
+    import importlib
+
     from wpjax import train as wtrain
 
-    steps_per_chunk = max(1, args.steps // args.chunks)
     if args.target == "toy":
-        base = {"train": wtrain.TrainConfig(steps=args.steps, batch_size=32, lr=3e-3,
+        return {"train": wtrain.TrainConfig(steps=args.steps, batch_size=32, lr=3e-3,
                                             grad_clip=None),
                 "policy": ToyPolicyConfig()}
+    method, quick = _method(args), args.preset == "quick"
+    mod = importlib.import_module(f"wpjax.algos.{method}")
+    paper = {"pusht": "pusht", "kitchen": "kitchen"}[args.target]
+    preset = args.policy_preset or ("quick" if quick else paper)
+    if not callable(getattr(mod, preset, None)):
+        presets = sorted(n for n in ("quick", "quick_wavelet", "pusht", "pusht_wavelet", "paper",
+                                     "kitchen", "kitchen_wavelet") if hasattr(mod, n))
+        raise cli.UsageError(f"--policy-preset {preset}: wpjax.algos.{method} has no preset "
+                             f"{preset!r}; choose from {', '.join(presets)}")
+    if quick:
+        train_cfg = wtrain.TrainConfig.quick()
+    elif args.target == "pusht":
+        train_cfg = wtrain.TrainConfig.dp_pusht(steps=args.steps)
+    else:
+        train_cfg = wtrain.TrainConfig.bet_kitchen()
+    return {"train": dataclasses.replace(train_cfg, steps=args.steps),
+            "policy": getattr(mod, preset)()}
+
+
+def _load_demos(args: argparse.Namespace, obs_dim: int, action_dim: int) -> Any:
+    """--data (our .npz; for pusht also DP's .zarr), checked against the env's dimensions."""
+    from wpjax import data as wdata
+
+    path = str(args.data)
+    with cli.user_errors(f"--data {path}", f"pass {args.target} demos (docs/cli.md)"):
+        zarr = args.target == "pusht" and path.rstrip("/").endswith(".zarr")
+        dataset = wdata.load_zarr(path) if zarr else wdata.load_npz(path)
+    if dataset.obs.shape[1] != obs_dim or dataset.action.shape[1] != action_dim:
+        raise cli.UsageError(
+            f"--data {path}: --target {args.target} needs obs (N, {obs_dim}) and action "
+            f"(N, {action_dim}), got {dataset.obs.shape} and {dataset.action.shape}")
+    return dataset
+
+
+def build_target(args: argparse.Namespace, static: Mapping[str, Any], mesh: Any) -> Problem:
+    """Problem for one program of the chosen --target."""
+    steps_per_chunk = max(1, args.steps // args.chunks)
+    base = base_configs(args)
+    kw = dict(steps_per_chunk=steps_per_chunk, n_envs=args.n_envs,
+              max_steps=args.episode_length, mesh=mesh)
+    if args.target == "toy":
         return _engine_problem(toy_policy, toy_dataset(key=jax.random.PRNGKey(0)), ToyReach(),
-                               base, static, steps_per_chunk=steps_per_chunk,
-                               n_envs=args.n_envs, max_steps=args.eval_steps, mesh=mesh)
+                               base, static, **kw)
+    from wpjax import algos
+
+    method = _method(args)
     if args.target == "pusht":
-        import importlib
-
         from envs import pusht
-        from wpjax import algos
-        from wpjax import data as wdata
 
-        if args.data is None:
-            raise SystemExit("--target pusht needs --data (our .npz demos or DP's .zarr)")
-        path = str(args.data)
-        is_zarr = path.rstrip("/").endswith(".zarr")
-        dataset = wdata.load_zarr(path) if is_zarr else wdata.load_npz(path)
-        mod = importlib.import_module(f"wpjax.algos.{args.method}")
-        preset = args.policy_preset or ("quick" if args.preset == "quick" else "pusht")
-        if not hasattr(mod, preset):
-            raise SystemExit(f"wpjax.algos.{args.method} has no preset {preset!r}")
-        policy_cfg = getattr(mod, preset)()
-        train_cfg = (wtrain.TrainConfig.quick() if args.preset == "quick"
-                     else wtrain.TrainConfig.dp_pusht(steps=args.steps))
-        train_cfg = dataclasses.replace(train_cfg, steps=args.steps)
-        base = {"train": train_cfg, "policy": policy_cfg}
-        return _engine_problem(lambda c: algos.make_policy(args.method, c), dataset,
-                               pusht.PushT(), base, static, steps_per_chunk=steps_per_chunk,
-                               n_envs=args.n_envs, max_steps=args.eval_steps, mesh=mesh)
-    raise SystemExit(f"unknown --target {args.target!r}")
+        env, dims = pusht.PushT(), (20, 2)
+    else:
+        from envs import kitchen
+
+        env = kitchen.KitchenEnv(kitchen.KitchenConfig())
+        dims = (env.observation_size, env.action_size)
+    return _engine_problem(lambda c: algos.make_policy(method, c), _load_demos(args, *dims),
+                           env, base, static, **kw)
 
 
 # ----------------------------------------------------------------------------- runner
@@ -522,7 +584,7 @@ def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = 
 
 def sweep_table(rows: Sequence[Mapping[str, Any]], spec: SweepSpec,
                 metrics: Sequence[str] = ("score", "success", "loss")) -> Table:
-    """Mean ± std over seeds per configuration."""
+    """Mean ± std over seeds per configuration of each of `metrics`."""
     names = [a.name for a in spec.separate + spec.grid]
     groups: dict[tuple, list[Mapping[str, Any]]] = {}
     for r in rows:
@@ -530,43 +592,159 @@ def sweep_table(rows: Sequence[Mapping[str, Any]], spec: SweepSpec,
     t = Table(f"Sweep ({len(spec.seeds)} seeds per configuration)", list(metrics),
               row_header="Configuration", digits=4,
               note="mean ± sample std (ddof=1) over seeds; score = mean max reward per "
-                   "episode, success = success rate.")
+                   "episode, success = success rate; T1..T5 = P(at least N tasks), "
+                   "entropy_bits = task-order entropy (kitchen); loss = the last chunk's "
+                   "training loss.")
     for key, rs in groups.items():
         t.add(_label(dict(zip(names, key))), {m: [r[m] for r in rs] for m in metrics})
     return t
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    """CLI entry point (see module docstring)."""
+def grid_names(args: argparse.Namespace) -> str:
+    """'train.<field> (...), policy.<field> (...)': the sweepable names of --target."""
+    base = base_configs(args)
+    return "; ".join(f"{group}.<field> with field one of "
+                     f"{', '.join(f.name for f in dataclasses.fields(cfg))}"
+                     for group, cfg in sorted(base.items(), reverse=True))
+
+
+def check_axes(args: argparse.Namespace) -> None:
+    """Every --grid / --separate axis names a field of --target's configs and its values make
+    valid configs (each value tried alone); otherwise a one-line `cli.UsageError`."""
+    base = base_configs(args)
+    for flag, axes in (("--grid", args.grid), ("--separate", args.separate)):
+        for axis in axes:
+            text = f"{flag} {axis.name}={','.join(map(str, axis.values))}"
+            for value in axis.values:
+                try:
+                    apply_overrides(base, {axis.name: value})
+                except (ValueError, TypeError) as e:
+                    raise cli.UsageError(f"{text}: {e}; sweepable names: {grid_names(args)} "
+                                         "(nested fields with dots, e.g. "
+                                         "policy.trunk.n_layer)") from e
+
+
+def _axis_arg(text: str) -> Axis:
+    try:
+        return parse_axis(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+EXAMPLES = """examples:
+  python -m experiments.sweep --target toy --seeds 3 --grid train.lr=3e-3,1e-2 \\
+      --grid policy.alpha=0,1e-3 --separate policy.width=16,32
+  python -m experiments.sweep --target pusht --data runs/pusht/demos/expert-24-seed0.npz \\
+      --seeds 1 --grid train.lr=1e-4,3e-4 --steps 20 --chunks 1 --n-envs 4 --episode-length 40
+  python -m experiments.sweep --target pusht --data demos.npz --preset paper \\
+      --separate policy.sampling.denoising_steps=10,100 --grid policy.alpha=0.05,0.1
+  python -m experiments.sweep --target kitchen --data kitchen_demos.npz --method bet \\
+      --policy-preset quick_wavelet --grid train.lr=3e-4,1e-3 --steps 300 --n-envs 64
+
+sweepable names (--grid / --separate NAME=v1,v2):
+{names}
+"""
+
+
+def parser() -> argparse.ArgumentParser:
+    """CLI flags (shared ones from experiments.cli; `--methods` is not one: a sweep trains
+    one --method)."""
+    from wpjax.algos import diffusion
+    from wpjax.train import TrainConfig
+
+    def names(cfg: Any) -> str:
+        return ", ".join(f.name for f in dataclasses.fields(cfg))
+
+    text = (f"train.<field>: a field of wpjax.train.TrainConfig ({names(TrainConfig)}); "
+            "policy.<field>: a field of the target's policy config, nested ones with dots; "
+            f"toy: {names(ToyPolicyConfig)}; pusht / kitchen: the --method's config (e.g. "
+            f"diffusion: {names(diffusion.DiffusionConfig)}; its sampling options as "
+            "policy.sampling.<field>).")
+    epilog = EXAMPLES.format(names=textwrap.fill(text, width=94, initial_indent="  ",
+                                                 subsequent_indent="  "))
     ap = cli.ArgumentParser(
-        prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
-        parents=[cli.parent_parser(default_n_envs=64)],
+        prog="python -m experiments.sweep", description=__doc__,
+        parents=[cli.parent_parser(default_n_envs=64, with_methods=False)],
+        epilog=epilog + "\n" + cli.EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--target", choices=("toy", "pusht"), default="toy")
-    ap.add_argument("--grid", action="append", default=[], type=parse_axis,
-                    help="shape-preserving axis NAME=v1,v2 (vmapped); repeatable")
-    ap.add_argument("--separate", action="append", default=[], type=parse_axis,
+    ap.add_argument("--target", choices=TARGETS, default="toy",
+                    help="what is trained and evaluated: toy (a 1-D reach env, CPU seconds), "
+                         "pusht (envs.pusht with --data demos), kitchen (envs.kitchen with "
+                         "--data demos, BeT-family methods); default toy")
+    ap.add_argument("--grid", action="append", default=[], type=_axis_arg, metavar="NAME=V,..",
+                    help="shape-preserving axis NAME=v1,v2 (vmapped in one program); "
+                         "repeatable; names below")
+    ap.add_argument("--separate", action="append", default=[], type=_axis_arg,
+                    metavar="NAME=V,..",
                     help="shape-changing axis NAME=v1,v2 (one program each); repeatable")
-    ap.add_argument("--steps", type=int, default=300, help="training steps per point")
-    ap.add_argument("--chunks", type=int, default=3, help="train_chunk calls (progress steps)")
-    ap.add_argument("--method", default="diffusion", help="pusht: wpjax.algos module")
+    ap.add_argument("--steps", type=cli.positive_int, default=300,
+                    help="training steps per point (default 300)")
+    ap.add_argument("--chunks", type=cli.positive_int, default=3,
+                    help="train_chunk calls per program, each a progress step and a "
+                         "checkpoint (default 3)")
+    ap.add_argument("--method", default=None,
+                    choices=sorted({m for ms, _ in TARGET_METHODS.values() for m in ms}),
+                    help="pusht and kitchen: the wpjax.algos module to train (pusht: any, "
+                         "default diffusion; kitchen: bet or vqbet, default bet)")
     ap.add_argument("--policy-preset", default=None,
-                    help="pusht: preset function of the algos module (default quick / pusht; "
-                         "pusht_wavelet for DP-Wavelet)")
-    ap.add_argument("--data", default=None, help="pusht: demos (.npz ours or DP .zarr)")
-    ap.add_argument("--eval-seed", type=int, default=1234)
-    ap.add_argument("--eval-steps", type=int, default=None,
-                    help="episode length of the evaluation rollouts (default: the env's)")
-    ap.add_argument("--max-seconds", type=float, default=None,
-                    help="stop (checkpointed) after the chunk that passes this wall budget")
-    ap.add_argument("--distributed", action="store_true", help="jax.distributed.initialize first")
-    ap.add_argument("--no-progress", action="store_true")
+                    help="pusht and kitchen: the preset function of the --method's module "
+                         "(default: quick for --preset quick, else pusht / kitchen; e.g. "
+                         "pusht_wavelet for DP-Wavelet, quick_wavelet / kitchen_wavelet for "
+                         "Wavelet-BeT)")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="pusht and kitchen (required): demos, our .npz (`python -m "
+                         "experiments.pusht|kitchen collect`) or, for pusht, DP's .zarr")
+    ap.add_argument("--eval-seed", type=cli.nonneg_int, default=1234,
+                    help="seed of the evaluation's env resets and policy sampling, the same "
+                         "for every point (default 1234)")
+    ap.add_argument("--episode-length", type=cli.positive_int, default=None,
+                    dest="episode_length",
+                    help="control steps of each evaluation rollout (default: the env's episode "
+                         "length)")
+    ap.add_argument("--max-seconds", type=cli.nonneg_float, default=None,
+                    help="wall-clock budget in seconds: stop (checkpointed) after the chunk "
+                         "that passes it (0: after the first); continue with --resume --out "
+                         "DIR")
+    ap.add_argument("--distributed", action="store_true",
+                    help="call jax.distributed.initialize first (several hosts)")
+    ap.add_argument("--no-progress", action="store_true",
+                    help="no progress bar over the training chunks (WPJAX_NO_TQDM=1 does the "
+                         "same everywhere)")
+    cli.retired_flags(ap, {"--eval-steps": "now --episode-length",
+                           "--methods": "a sweep trains one method: --method"})
+    return ap
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Flags that only some targets take, and the sweep axes; a `cli.UsageError` otherwise."""
+    if args.target == "toy":
+        given = [f for f, v in (("--method", args.method), ("--policy-preset",
+                 args.policy_preset), ("--data", args.data)) if v is not None]
+        if given:
+            raise cli.UsageError(f"{', '.join(given)}: --target toy trains its own MLP "
+                                 "policy on its own demos; use --target pusht or kitchen")
+    else:
+        methods, _ = TARGET_METHODS[args.target]
+        if args.method is not None and args.method not in methods:
+            raise cli.UsageError(f"--method {args.method}: --target {args.target} takes one of "
+                                 f"{', '.join(methods)}")
+        if args.data is None:
+            raise cli.UsageError(f"--target {args.target} needs --data (demos: `python -m "
+                                 f"experiments.{args.target} collect --data FILE.npz`)")
+    check_axes(args)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """CLI entry point (see module docstring); a user error is one line and exit status 2."""
+    ap = parser()
     args = ap.parse_args(argv)
+    return cli.user_errors_exit(ap.prog, lambda: _main(args))
+
+
+def _main(args: argparse.Namespace) -> dict[str, Any]:
+    check_args(args)
     if args.distributed:
         sharding.init_distributed()
-    cli.check_seeds(args.seeds)
-    if args.n_envs is None or args.n_envs < 1:
-        raise SystemExit("--n-envs must be >= 1")
     t_start = time.time()
     spec = SweepSpec(tuple(range(args.seeds)), tuple(args.grid), tuple(args.separate))
     run_dir = rundir.make_run_dir("sweep", f"{args.target}-{args.preset}", out=args.out,
@@ -579,15 +757,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
               f"... --resume --out {run_dir}")
         rundir.finish(run_dir, t0=t_start)
         return {"run_dir": run_dir, "table": None, **out}
-    table = sweep_table(out["rows"], spec)
+    metrics = TARGET_METRICS[args.target]
+    table = sweep_table(out["rows"], spec, metrics=(*metrics, "loss"))
     table.save(run_dir, "sweep")
     rundir.save_json(run_dir / "results.json", {k: v for k, v in out.items() if k != "spec"})
     rundir.save_csv(run_dir / "results.csv", out["rows"])
-    labels = [r[0] for r in table.rows]
-    means = [r[1]["score"].mean for r in table.rows]
-    stds = [r[1]["score"].std for r in table.rows]
-    plots.plot_sweep(labels, means, stds, run_dir / "sweep.png", ylabel="score",
-                      title=f"{args.target}: score per configuration")
+    series = {m: ([r[1][m].mean for r in table.rows], [r[1][m].std for r in table.rows])
+              for m in metrics}
+    plots.plot_sweep([r[0] for r in table.rows], series, run_dir / "sweep.png",
+                     title=f"{args.target}: mean ± std over {len(spec.seeds)} seeds per "
+                           "configuration")
     info = rundir.run_info(t_start, mesh=out["mesh"], n_points=len(out["rows"]),
                            timings=out["timings"])
     rundir.save_json(run_dir / "run_info.json", info)

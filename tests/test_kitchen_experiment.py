@@ -105,7 +105,7 @@ def test_presets_and_ablation_configs():
     (["--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
     (["--steps", "0"], "argument --steps: must be >= 1, got 0"),
     (["--n-demos", "0"], "argument --n-demos: must be >= 1, got 0"),
-    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number > 0"),
+    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number >= 0"),
     (["--data-seed", "-3"], "argument --data-seed: must be >= 0, got -3"),
 ])
 def test_bad_flags_are_one_line_errors(argv, words, capsys, tmp_path):

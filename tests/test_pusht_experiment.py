@@ -122,7 +122,7 @@ def _user_error(argv, capsys):
     (["--n-envs", "-1"], "argument --n-envs: must be >= 1, got -1"),
     (["--steps", "0"], "argument --steps: must be >= 1, got 0"),
     (["--n-demos", "0"], "argument --n-demos: must be >= 1, got 0"),
-    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number > 0"),
+    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number >= 0"),
     (["--seeds", "0"], "argument --seeds: must be >= 1"),
     (["--eval-seed", "x"], "argument --eval-seed: must be an integer >= 0, got 'x'"),
     (["--methods", "dp_t,nope"], "argument --methods: unknown 'nope'; choose from dp_t"),
