@@ -9,8 +9,7 @@
 # Writes OUT_DIR/{convimpl-s1,convimpl-s3,torch,eval,eval-bf16,eval-bf16-tanh,
 # eval-bf16-tanh-full,eval-bf16-tanh-library,eval-bf16-tanh-nocache,prof-eval,orig,origdp,lift,
 # prof,eval-all-contacts,torch-compile,eval-dp-wavelet,eval-dp-wavelet-full,
-# eval-dp-wavelet-conv,eval-dp-wavelet-tanh,eval-dp-wavelet-best,origdp-wavelet,
-# origdp-wavelet-best,origdp-wavelet-conv,origdp-wavelet-tanh,eval-dp-wavelet-reduce,eval-ddpm,
+# eval-dp-wavelet-tanh,origdp-wavelet,origdp-wavelet-tanh,eval-dp-wavelet-reduce,eval-ddpm,
 # eval-ddpm-reduce,origdp-wavelet-reduce,origdp-reduce,eval-big,policy,policy-dp-wavelet,
 # xla-options-dp-wavelet,xla-options-dp-t}/
 # (Markdown + JSON of each tool) and OUT_DIR/log-*.txt.
@@ -30,10 +29,10 @@ mkdir -p "$out"
 # eps: episodes per original-env process; dps: env steps per process with a DP in the loop.
 # Shorter samples are noisy (two runs of 4 episodes on one machine differed by up to 11%), and
 # these add only seconds to steps that start-up and compiles dominate.
-q=() envs=(1024 4096 16384) big=65536 lift=(--batch 1024 --time 4096) eps=40 dps=480 dev=() dpq=()
+q=() envs=(1024 4096 16384) big=65536 lift=(--batch 1024 --time 4096) eps=40 dps=480 dev=()
 if [[ ${QUICK:-0} == 1 ]]; then
-  q=(--quick) envs=(8 16) big=32 lift=(--batch 4 --time 256) eps=1 dev=(--device cpu --threads 1)
-  dpq=(--dp-quick) dps=8
+  q=(--preset quick) envs=(8 16) big=32 lift=(--batch 4 --time 256) eps=1
+  dev=(--device cpu --threads 1) dps=8
 fi
 export PYTHONUNBUFFERED=1 SDL_VIDEODRIVER=dummy XLA_PYTHON_CLIENT_MEM_FRACTION=0.5
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/runs/jaxcache}
@@ -71,7 +70,7 @@ if wanted convimpl; then
              "DP-T conv" "MinGPT conv"; do
       set -- $c
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 timeout 330 python -m experiments.bench.train \
-        "${q[@]}" --only "$1" --seeds "$s" --conv-impl "$2" --compile-only \
+        "${q[@]}" --trunks "$1" --seeds "$s" --conv-impl "$2" --compile-only \
         > "$out/log-warm-$1-$2-s$s.txt" 2>&1 &
     done
   done
@@ -87,42 +86,42 @@ fi
 # 1. train step: official PyTorch (eager, TF32 on: JAX's float32 matmul default on Hopper)
 #    and wpjax, same process, same batches
 step torch 260 python -m experiments.bench.official "${q[@]}" "${dev[@]}" --impls eager --tf32 \
-  --steps 50 --warmup 10 --also-wpjax --wpjax-chunk 20 --wpjax-repeats 3 --out "$out/torch"
+  --timed-steps 50 --warmup 10 --also-wpjax --wpjax-chunk 20 --wpjax-repeats 3 --out "$out/torch"
 # 2. MJX Push-T eval throughput, DP-T paper size in the loop
-step eval 140 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
+step eval 140 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[@]}" --env-steps 100 \
   --repeats 2 --out "$out/eval"
-# 2a. the same policy sampling in bf16 (DiffusionConfig.inference_dtype), and 4x more envs;
+# 2a. the same policy sampling in bf16 (SamplingOptions.dtype), and 4x more envs;
 #     BF the DDIM-10 bf16 program, G the same with GELU's tanh form (evalgelu's, the base of the
 #     A/Bs below)
-BF=(--samplers ddim-10 --steps 48 --repeats 2 --dtype bfloat16)
+BF=(--samplers ddim-10 --env-steps 48 --repeats 2 --dtype bfloat16)
 G=("${BF[@]}" --gelu tanh)
 step evalbf 200 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[-1]}" "$big" \
   "${BF[@]}" --out "$out/eval-bf16"
-# bf16 with GELU's tanh form (DiffusionConfig.inference_gelu), the fastest DP-T program
+# bf16 with GELU's tanh form (SamplingOptions.gelu), the fastest DP-T program
 # (BENCHMARKS.md, "Sampling options")
 step evalgelu 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
   "${G[@]}" --out "$out/eval-bf16-tanh"
 # the A/B of sampling DP-T on the 9 tokens its executed actions depend on (the default,
-# DiffusionConfig.inference_truncate) against all 16, as DP (--full-horizon)
+# SamplingOptions.truncate) against all 16, as DP (--no-truncate)
 step evalfull 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
-  "${G[@]}" --full-horizon --out "$out/eval-bf16-tanh-full"
+  "${G[@]}" --no-truncate --out "$out/eval-bf16-tanh-full"
 # the A/B of MJX's 5x5 factorisations as fused arithmetic (wpjax.linalg, PushT's default on a
 # GPU; evalgelu) against JAX's cuSOLVER / cuBLAS calls (--library-linalg)
 step evallinalg 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
   "${G[@]}" --library-linalg --out "$out/eval-bf16-tanh-library"
 # the A/B of encoding DP-T's observation tokens once per policy call (the default,
-# DiffusionConfig.inference_cache_condition) against at every denoising step
+# SamplingOptions.condition_cache) against at every denoising step
 step evalcache 150 python -m experiments.bench.eval "${q[@]}" --n-envs "$big" \
   "${G[@]}" --no-condition-cache --out "$out/eval-bf16-tanh-nocache"
 # 2b. where the eval program's time goes (policy sampling vs env step; command buffers off)
 step profeval 120 python -m experiments.bench.profile_eval "${q[@]}" --n-envs "${envs[-1]}" \
-  --steps 16 --out "$out/prof-eval"
+  --env-steps 16 --out "$out/prof-eval"
 # 3. the original Push-T (pymunk) in CPU processes
 step orig 75 python -m experiments.bench.original_env --processes 1 "$procs" --episodes "$eps" \
   --out "$out/orig"
 # 3b. the original Push-T in an AsyncVectorEnv with the same DP-T (DDIM-10, DDPM-100) in the loop
-step origdp 90 python -m experiments.bench.original_env --policies --dp-samplers ddim-10 ddpm-100 \
-  --dp-envs "$procs" --dp-steps "$dps" "${dpq[@]}" --out "$out/origdp"
+step origdp 90 python -m experiments.bench.original_env --policies --samplers ddim-10 ddpm-100 \
+  --dp-envs "$procs" --dp-env-steps "$dps" "${q[@]}" --out "$out/origdp"
 # 4. lifting bandwidth at 1 GiB, 20 chained round trips per timed call (a device-side loop, so
 #    host dispatch drops out), with jaxwt as a baseline where its wheel is carried; the db2
 #    halo kernels compile for about 30 s (the whole part: about 72 s on an H200)
@@ -130,61 +129,49 @@ step lift 150 python -m experiments.bench.lifting --no-pywt "${lift[@]}" \
   --channels 64 --repeats 5 --loop 20 --wavelets haar db2 --out "$out/lift"
 # 5. where the wavelet trunks' step time goes (compiles anew, command buffers off: ~100 s for
 #    WaveletNet, ~210 s for DP-Wavelet)
-step prof 400 python -m experiments.bench.profile_train "${q[@]}" --only MinGPT DP-T WaveletNet DP-Wavelet \
-  --depth 3 --out "$out/prof"
+step prof 400 python -m experiments.bench.profile_train "${q[@]}" \
+  --trunks MinGPT DP-T WaveletNet DP-Wavelet --depth 3 --out "$out/prof"
 # 6. the env with all 34 contact rows in its solve (the A/B of envs.pusht.MAX_CONTACTS)
-step evalc 140 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[@]}" --steps 100 \
+step evalc 140 python -m experiments.bench.eval "${q[@]}" --n-envs "${envs[@]}" --env-steps 100 \
   --repeats 2 --samplers ddim-10 --max-contacts all --out "$out/eval-all-contacts"
 # 7. official PyTorch under torch.compile (its compile happens in the first step)
 step torchc 400 python -m experiments.bench.official "${q[@]}" "${dev[@]}" --impls compile --tf32 \
-  --steps 30 --warmup 5 --out "$out/torch-compile"
+  --timed-steps 30 --warmup 5 --out "$out/torch-compile"
 # 8. the paper's own policy in the loop: DP-Wavelet (28 M params) sampling DDIM-10 in bf16 in
 #    MJX and in the original env (same processes as origdp), at 16,384 and 65,536 envs
 W=(--trunk dp-wavelet "${BF[@]}")
 step evalw 300 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" "$big" --out "$out/eval-dp-wavelet"
 # the A/B of DP-Wavelet sampling on the 9 tokens the executed actions depend on (the default,
-# DiffusionConfig.inference_truncate) against all 16 (--full-horizon)
+# SamplingOptions.truncate) against all 16 (--no-truncate)
 step evalwfull 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
-  --n-envs "${envs[-1]}" --full-horizon --out "$out/eval-dp-wavelet-full"
-# the A/B of DP-Wavelet's convolutions as lax.conv_general_dilated at sampling time
-# (DiffusionConfig.inference_conv_impl) against its matmul form (evalw)
-step evalwconv 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
-  --n-envs "${envs[-1]}" --conv-impl conv --out "$out/eval-dp-wavelet-conv"
+  --n-envs "${envs[-1]}" --no-truncate --out "$out/eval-dp-wavelet-full"
 # the A/B of GELU's tanh form in DP-Wavelet's feed-forwards at sampling time
-# (DiffusionConfig.inference_gelu, DPWaveletConfig.gelu) against the trained erf form (evalw)
+# (SamplingOptions.gelu, DPWaveletConfig.gelu) against the trained erf form (evalw)
 step evalwtanh 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" --gelu tanh --out "$out/eval-dp-wavelet-tanh"
-# both, the fastest DP-Wavelet program in MJX (BENCHMARKS.md, "Sampling options"), at both sizes
-step evalwbest 300 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
-  --n-envs "${envs[-1]}" "$big" --conv-impl conv --gelu tanh --out "$out/eval-dp-wavelet-best"
-OW=(--policies --dp-samplers ddim-10 --dp-trunk dp-wavelet --dp-dtype bfloat16 --dp-envs "$procs"
-    --dp-steps "$dps" "${dpq[@]}")
+OW=(--policies --samplers ddim-10 --trunk dp-wavelet --dtype bfloat16 --dp-envs "$procs"
+    --dp-env-steps "$dps" "${q[@]}")
 step origdpw 120 python -m experiments.bench.original_env "${OW[@]}" --out "$out/origdp-wavelet"
-step origdpwbest 120 python -m experiments.bench.original_env "${OW[@]}" --dp-conv-impl conv \
-  --dp-gelu tanh --out "$out/origdp-wavelet-best"
-# which of the two makes the policy slower at the original's batch of 16 (with both, a policy
-# call is slower there than without: BENCHMARKS.md, "Evaluation against the original env")
-step origdpwconv 120 python -m experiments.bench.original_env "${OW[@]}" --dp-conv-impl conv \
-  --out "$out/origdp-wavelet-conv"
-step origdpwtanh 120 python -m experiments.bench.original_env "${OW[@]}" --dp-gelu tanh \
+# the tanh GELU at the original's batch of 16
+step origdpwtanh 120 python -m experiments.bench.original_env "${OW[@]}" --gelu tanh \
   --out "$out/origdp-wavelet-tanh"
-# 9. the A/B of the attentions' form at sampling time (DiffusionConfig.inference_attn_impl):
+# 9. the A/B of the attentions' form at sampling time (SamplingOptions.attn_impl):
 #    "reduce" (fused broadcast products, no transposes or batched matmuls) against the einsum
 #    form, for the two policy-bound cases: DP-Wavelet DDIM-10 (evalw is its baseline) and DP-T
 #    DDPM-100 (bf16, tanh GELU, 16,384 envs), each on both sides
 step evalwattn 200 python -m experiments.bench.eval "${q[@]}" "${W[@]}" \
   --n-envs "${envs[-1]}" --attn-impl reduce --out "$out/eval-dp-wavelet-reduce"
-D=(--samplers ddpm-100 --max-envs-ddpm "${envs[-1]}" --steps 48 --repeats 1 --dtype bfloat16
+D=(--samplers ddpm-100 --max-envs-ddpm "${envs[-1]}" --env-steps 48 --repeats 1 --dtype bfloat16
    --gelu tanh --n-envs "${envs[-1]}")
 step evalddpm 150 python -m experiments.bench.eval "${q[@]}" "${D[@]}" --out "$out/eval-ddpm"
 step evalddpmattn 150 python -m experiments.bench.eval "${q[@]}" "${D[@]}" --attn-impl reduce \
   --out "$out/eval-ddpm-reduce"
-step origdpwattn 120 python -m experiments.bench.original_env "${OW[@]}" --dp-attn-impl reduce \
+step origdpwattn 120 python -m experiments.bench.original_env "${OW[@]}" --attn-impl reduce \
   --out "$out/origdp-wavelet-reduce"
 step origdpattn 120 python -m experiments.bench.original_env --policies \
-  --dp-samplers ddim-10 ddpm-100 \
-  --dp-envs "$procs" --dp-steps "$dps" "${dpq[@]}" --dp-attn-impl reduce --out "$out/origdp-reduce"
+  --samplers ddim-10 ddpm-100 \
+  --dp-envs "$procs" --dp-env-steps "$dps" "${q[@]}" --attn-impl reduce --out "$out/origdp-reduce"
 # 10. beyond 65,536 envs: does the GPU still gain from a larger batch? DP-T DDIM-10 as
 #     evalgelu, 2x and 4x its envs (BENCHMARKS.md, "Sampling options", has the answer).
 #     Its own memory fraction: at 262,144 envs the program's buffers take about 42 GB (XLA's
@@ -197,7 +184,7 @@ step evalbig 300 env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 \
 #     as the official code samples (float32) and DP-Wavelet in bf16 (BENCHMARKS.md, "Sampling
 #     options")
 pb=(--batch 1 16 128 1024 8192 --repeats 20) pq=()
-if [[ ${QUICK:-0} == 1 ]]; then pb=(--batch 1 4 --repeats 2) pq=(--quick); fi
+if [[ ${QUICK:-0} == 1 ]]; then pb=(--batch 1 4 --repeats 2) pq=(--preset quick); fi
 step policy 200 python -m experiments.bench.policy "${pq[@]}" "${pb[@]}" --out "$out/policy"
 step policyw 260 python -m experiments.bench.policy "${pq[@]}" "${pb[@]}" --trunk dp-wavelet \
   --dtype bfloat16 --out "$out/policy-dp-wavelet"

@@ -7,7 +7,7 @@ One policy call is `vmap(policy.act)` over `--batch` observation histories (Push
 keypoint observations, 2 steps), jitted on JAX's default device: the whole sampler (DDIM or
 DDPM steps of the network) and the returned chunk of 2-d target actions (8 at paper size). This is
 the call a robot makes at batch 1, that the original env's benchmark makes at batch 16 (one
-window per env process, `bench.original_env --dp-samplers`), and that the MJX eval loop
+window per env process, `bench.original_env --samplers`), and that the MJX eval loop
 makes over thousands of envs (`bench.eval`). The policy is `harness.dp_policy`'s (DP-T or
 DP-Wavelet at the paper's Push-T size, freshly initialised: the time does not depend on the
 weights).
