@@ -31,3 +31,20 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture
+def user_error(capsys):
+    """`user_error(main, argv)`: run a CLI's `main(argv)`, which must stop on a user error with
+    exit status 2 and one line `<prog>: error: ...` on stderr, no traceback; returns that
+    line."""
+    def run(main, argv):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2, (e.value.code, err)
+        assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+        assert err.startswith("python -m experiments.") and ": error: " in err, err
+        return err
+
+    return run

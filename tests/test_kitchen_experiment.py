@@ -108,21 +108,16 @@ def test_presets_and_ablation_configs():
     (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number >= 0"),
     (["--data-seed", "-3"], "argument --data-seed: must be >= 0, got -3"),
 ])
-def test_bad_flags_are_one_line_errors(argv, words, capsys, tmp_path):
-    with pytest.raises(SystemExit) as e:
-        X.main(["--preset", "tiny", "--out", str(tmp_path / "run"), *argv])
-    err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err
+def test_bad_flags_are_one_line_errors(argv, words, user_error, tmp_path):
+    err = user_error(X.main, ["--preset", "tiny", "--out", str(tmp_path / "run"), *argv])
     assert err.startswith("python -m experiments.kitchen: error: ") and words in err
 
 
-def test_a_bad_demo_file_is_a_one_line_error_naming_it(capsys, tmp_path):
+def test_a_bad_demo_file_is_a_one_line_error_naming_it(user_error, tmp_path):
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(np.random.default_rng(0).bytes(64))
-    with pytest.raises(SystemExit) as e:
-        X.main(["--preset", "tiny", "--out", str(tmp_path / "run"), "--data", str(garbage)])
-    err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and len(err.splitlines()) == 1
+    err = user_error(X.main, ["--preset", "tiny", "--out", str(tmp_path / "run"), "--data",
+                              str(garbage)])
     assert f"--data {garbage}: cannot read dataset file" in err and "collect" in err
 
 

@@ -13,13 +13,6 @@ from envs import kitchen_tasks as KT
 from wpjax import evaluate, stats
 
 
-def _orders(rows, max_tasks=7):
-    a = np.full((len(rows), max_tasks), -1, np.int32)
-    for i, r in enumerate(rows):
-        a[i, : len(r)] = r
-    return a
-
-
 def test_task_metrics_known_orders():
     ids = np.array([[0, 1, 2, 3], [0, 1, 2, 3], [5, 6, 0, -1], [-1, -1, -1, -1]])
     assert KT.task_sequences(ids) == ["btls", "btls", "mkb", ""]

@@ -108,15 +108,6 @@ def test_protocol_starts_are_the_original_seeds():
         np.testing.assert_allclose(starts[i], pusht.original_seed_state(100_000 + i))
 
 
-def _user_error(argv, capsys):
-    """main(argv)'s exit status and its stderr, which must be one line and no traceback."""
-    with pytest.raises(SystemExit) as e:
-        exp.main(argv)
-    err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    return e.value.code, err
-
-
 @pytest.mark.parametrize("argv,words", [
     (["--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
     (["--n-envs", "-1"], "argument --n-envs: must be >= 1, got -1"),
@@ -134,24 +125,22 @@ def _user_error(argv, capsys):
     (["--condition-cache"], "--condition-cache: sampling.condition_cache=True needs a DP-T"),
     (["--sampler", "ddim-101"], "sampling.denoising_steps must be in [1, num_train_timesteps"),
 ])
-def test_bad_flags_are_one_line_errors_before_any_work(argv, words, capsys, tmp_path):
-    code, err = _user_error(["--preset", "tiny", "--out", str(tmp_path / "run"), *argv], capsys)
-    assert code == 2 and err.startswith("python -m experiments.pusht: error: ") and words in err
+def test_bad_flags_are_one_line_errors_before_any_work(argv, words, user_error, tmp_path):
+    err = user_error(exp.main, ["--preset", "tiny", "--out", str(tmp_path / "run"), *argv])
+    assert err.startswith("python -m experiments.pusht: error: ") and words in err
     assert not (tmp_path / "run").exists()  # refused before the run directory
 
 
-def test_bad_demo_files_are_one_line_errors_naming_the_file(capsys, tmp_path):
+def test_bad_demo_files_are_one_line_errors_naming_the_file(user_error, tmp_path):
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(b"not a zip file at all")
-    code, err = _user_error(["--preset", "tiny", "--out", str(tmp_path / "run"), "--data",
-                             str(garbage)], capsys)
-    assert code == 2 and f"--data {garbage}:" in err and "collect" in err
-    code, err = _user_error(["--preset", "tiny", "--out", str(tmp_path / "run"), "--zarr",
-                             str(tmp_path / "missing.zarr")], capsys)
-    assert code == 2 and f"--zarr {tmp_path / 'missing.zarr'}:" in err
+    run = ["--preset", "tiny", "--out", str(tmp_path / "run")]
+    err = user_error(exp.main, [*run, "--data", str(garbage)])
+    assert f"--data {garbage}:" in err and "collect" in err
+    err = user_error(exp.main, [*run, "--zarr", str(tmp_path / "missing.zarr")])
+    assert f"--zarr {tmp_path / 'missing.zarr'}:" in err
     few = _demo_file(tmp_path / "two.npz")  # 2 episodes, the tiny preset asks for 2: fine
-    code, err = _user_error(["--preset", "tiny", "--n-demos", "5", "--out",
-                             str(tmp_path / "run"), "--data", str(few)], capsys)
-    assert code == 2 and "holds 2 demos, fewer than the 5 asked for" in err
-    code, err = _user_error(["collect", "--preset", "tiny", "--data", str(few)], capsys)
-    assert code == 2 and f"--data {few} exists; choose another --data" in err
+    err = user_error(exp.main, [*run, "--n-demos", "5", "--data", str(few)])
+    assert "holds 2 demos, fewer than the 5 asked for" in err
+    err = user_error(exp.main, ["collect", "--preset", "tiny", "--data", str(few)])
+    assert f"--data {few} exists; choose another --data" in err

@@ -25,15 +25,6 @@ def _kitchen_demos(path):
     return path
 
 
-def _error(argv, capsys):
-    with pytest.raises(SystemExit) as e:
-        sweep.main(argv)
-    err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert err.startswith("python -m experiments.sweep: error: ")
-    return err
-
-
 def test_help_has_examples_targets_and_the_sweepable_names(capsys):
     with pytest.raises(SystemExit) as e:
         sweep.main(["--help"])
@@ -65,25 +56,25 @@ def test_help_has_examples_targets_and_the_sweepable_names(capsys):
     (["--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
     (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number >= 0"),
 ])
-def test_bad_flags_are_one_line_errors_before_any_work(argv, words, capsys, tmp_path):
-    err = _error([*argv, "--out", str(tmp_path / "run")], capsys)
-    assert words in err, err
+def test_bad_flags_are_one_line_errors_before_any_work(argv, words, user_error, tmp_path):
+    err = user_error(sweep.main, [*argv, "--out", str(tmp_path / "run")])
+    assert err.startswith("python -m experiments.sweep: error: ") and words in err, err
     assert not (tmp_path / "run").exists()
 
 
-def test_a_bad_or_misshapen_demo_file_is_one_line_naming_it(capsys, tmp_path):
+def test_a_bad_or_misshapen_demo_file_is_one_line_naming_it(user_error, tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"\x00" * 32)
-    err = _error(["--target", "kitchen", "--data", str(bad), "--out", str(tmp_path / "r")],
-                 capsys)
+    err = user_error(sweep.main, ["--target", "kitchen", "--data", str(bad), "--out",
+                                  str(tmp_path / "r")])
     assert f"--data {bad}:" in err
     wrong = tmp_path / "pusht_shaped.npz"
     rng = np.random.default_rng(0)
     wdata.save_npz(wrong, wdata.EpisodeDataset.create(
         rng.normal(size=(10, 20)).astype(np.float32), rng.normal(size=(10, 2)).astype(np.float32),
         np.array([10], np.int64)))
-    err = _error(["--target", "kitchen", "--data", str(wrong), "--out", str(tmp_path / "r2")],
-                 capsys)
+    err = user_error(sweep.main, ["--target", "kitchen", "--data", str(wrong), "--out",
+                                  str(tmp_path / "r2")])
     assert "--target kitchen needs obs (N, 14) and action (N, 3), got (10, 20)" in err
 
 

@@ -32,6 +32,7 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
+from experiments import cli
 from experiments.bench.harness import (
     benchmark_main,
     device_label,
@@ -40,16 +41,6 @@ from experiments.bench.harness import (
     rollout_throughput,
     sampling_record,
     sampling_text,
-)
-from experiments.cli import (
-    EPILOG,
-    ArgumentParser,
-    add_sampling_flags,
-    bench_preset_flag,
-    positive_int,
-    retired_flags,
-    sampling_options,
-    trunk_flag,
 )
 from wpjax import linalg as wlinalg
 
@@ -60,7 +51,7 @@ def run(args: argparse.Namespace) -> dict:
     rows = []
     params = None
     for sampler, steps in args.samplers:
-        options = sampling_options(args, sampler=sampler, denoising_steps=steps)
+        options = cli.sampling_options(args, sampler=sampler, denoising_steps=steps)
         policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
@@ -103,20 +94,20 @@ def to_markdown(result: dict) -> str:
 
 
 def _max_contacts(text: str) -> int | None:
-    return None if text == "all" else positive_int(text)
+    return None if text == "all" else cli.positive_int(text)
 
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.eval", description=__doc__,
-                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--n-envs", type=positive_int, nargs="+", default=[1024, 4096, 16384],
+    p = cli.ArgumentParser(prog="python -m experiments.bench.eval", description=__doc__,
+                           epilog=cli.EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n-envs", type=cli.positive_int, nargs="+", default=[1024, 4096, 16384],
                    dest="n_envs", help="parallel env counts, each timed (default 1024 4096 16384)")
-    p.add_argument("--max-envs-ddpm", type=positive_int, default=4096, dest="max_envs_ddpm",
+    p.add_argument("--max-envs-ddpm", type=cli.positive_int, default=4096, dest="max_envs_ddpm",
                    help="skip DDPM (>10 steps) above this many envs (default 4096)")
-    p.add_argument("--env-steps", type=positive_int, default=100, dest="env_steps",
+    p.add_argument("--env-steps", type=cli.positive_int, default=100, dest="env_steps",
                    help="control steps per timed run (default 100)")
-    p.add_argument("--repeats", type=positive_int, default=2,
+    p.add_argument("--repeats", type=cli.positive_int, default=2,
                    help="timed runs (best is kept; default 2)")
     p.add_argument("--max-contacts", type=_max_contacts, default=P.MAX_CONTACTS,
                    dest="max_contacts",
@@ -131,10 +122,10 @@ def parser() -> argparse.ArgumentParser:
     linalg.add_argument("--library-linalg", action="store_const", const=False,
                         dest="unrolled_linalg",
                         help="keep JAX's LAPACK / cuSOLVER calls for them on every backend")
-    bench_preset_flag(p, "policy")
-    trunk_flag(p)
-    add_sampling_flags(p, samplers=["ddim-10", "ddpm-100"], retired_prefix="--")
-    retired_flags(p, {"--quick": "now --preset quick", "--steps": "now --env-steps"})
+    cli.bench_preset_flag(p, "policy")
+    cli.trunk_flag(p)
+    cli.add_sampling_flags(p, samplers=["ddim-10", "ddpm-100"], retired_prefix="--")
+    cli.retired_flags(p, {"--quick": "now --preset quick", "--steps": "now --env-steps"})
     p.add_argument("--out", type=Path, default=None, help="folder for bench_eval.{md,json}")
     return p
 

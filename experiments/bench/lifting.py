@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import cli
 from experiments.bench.harness import benchmark_main, device_label, time_calls
-from experiments.cli import EPILOG, ArgumentParser, nonneg_int, positive_int
 from wpjax import lifting
 
 # Datasheet HBM bandwidth (bytes/s) by jax device_kind substring.
@@ -217,12 +217,12 @@ def to_markdown(result: list[dict]) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.lifting", description=__doc__,
-                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--batch", type=positive_int, default=256, help="batch size (default 256)")
-    p.add_argument("--time", type=positive_int, default=1024, help="time steps (default 1024)")
-    p.add_argument("--channels", type=positive_int, default=64, help="channels (default 64)")
-    p.add_argument("--levels", type=positive_int, default=4,
+    p = cli.ArgumentParser(prog="python -m experiments.bench.lifting", description=__doc__,
+                           epilog=cli.EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--batch", type=cli.positive_int, default=256, help="batch size (default 256)")
+    p.add_argument("--time", type=cli.positive_int, default=1024, help="time steps (default 1024)")
+    p.add_argument("--channels", type=cli.positive_int, default=64, help="channels (default 64)")
+    p.add_argument("--levels", type=cli.positive_int, default=4,
                    help="decomposition levels (default 4)")
     p.add_argument(
         "--wavelets", nargs="+", default=["haar", "db2", "cdf53", "cdf97"],
@@ -237,10 +237,10 @@ def parser() -> argparse.ArgumentParser:
         help="lifting paths to time (default: auto and xla; auto is the one-pass Pallas\n"
         "kernels for Haar and db2 periodization on a GPU, else xla; each path is timed once)",
     )
-    p.add_argument("--repeats", type=positive_int, default=20,
+    p.add_argument("--repeats", type=cli.positive_int, default=20,
                    help="timed repetitions (median is kept; default 20)")
     p.add_argument(
-        "--loop", type=nonneg_int, default=0,
+        "--loop", type=cli.nonneg_int, default=0,
         help="time K chained round trips (and copies) in one jitted lax.fori_loop per call and\n"
         "divide by K, so host dispatch drops out (default 0: one call per timing)",
     )

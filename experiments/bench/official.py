@@ -53,17 +53,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from experiments import cli
 from experiments.bench.harness import device_label, selected_train_cases, time_train_case, timed
-from experiments.cli import (
-    EPILOG,
-    ArgumentParser,
-    bench_preset_flag,
-    nonneg_int,
-    positive_int,
-    retired_flags,
-    trunks_flag,
-    user_errors_exit,
-)
 from experiments.rundir import REPO
 
 OFFICIAL = REPO / ".official"
@@ -661,33 +652,33 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.official", description=__doc__,
-                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    p = cli.ArgumentParser(prog="python -m experiments.bench.official", description=__doc__,
+                           epilog=cli.EPILOG, formatter_class=argparse.RawTextHelpFormatter)
     cuda = torch is not None and torch.cuda.is_available()
     p.add_argument("--device", default="cuda" if cuda else "cpu",
                    help="torch device (default: cuda when available, else cpu)")
-    bench_preset_flag(p)
+    cli.bench_preset_flag(p)
     p.add_argument("--impls", nargs="+", choices=["eager", "compile"], default=["eager", "compile"],
                    help="torch execution modes (default: eager compile)")
     p.add_argument("--compile-mode", default="default", dest="compile_mode",
                    choices=["default", "reduce-overhead", "max-autotune",
                             "max-autotune-no-cudagraphs"],
                    help="torch.compile mode for --impls compile (default: default)")
-    trunks_flag(p, ALL_NAMES)
-    retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks",
-                      "--steps": "now --timed-steps"})
-    p.add_argument("--bet-batches", type=positive_int, nargs="+", default=None,
+    cli.trunks_flag(p, ALL_NAMES)
+    cli.retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks",
+                          "--steps": "now --timed-steps"})
+    p.add_argument("--bet-batches", type=cli.positive_int, nargs="+", default=None,
                    dest="bet_batches",
                    help="BeT kitchen batch sizes (default 64 1024; --preset quick: 8)")
-    p.add_argument("--dp-batch", type=positive_int, default=None, dest="dp_batch",
+    p.add_argument("--dp-batch", type=cli.positive_int, default=None, dest="dp_batch",
                    help="DP Push-T batch size (default 256; --preset quick: 8)")
-    p.add_argument("--warmup", type=nonneg_int, default=20,
+    p.add_argument("--warmup", type=cli.nonneg_int, default=20,
                    help="untimed steps after the first (default 20)")
-    p.add_argument("--timed-steps", type=positive_int, default=100, dest="timed_steps",
+    p.add_argument("--timed-steps", type=cli.positive_int, default=100, dest="timed_steps",
                    help="timed optimiser steps (median is kept; default 100)")
     p.add_argument("--tf32", action="store_true",
                    help="allow TF32 matmuls/convs on CUDA (off by default, as in torch)")
-    p.add_argument("--threads", type=nonneg_int, default=0,
+    p.add_argument("--threads", type=cli.nonneg_int, default=0,
                    help="torch CPU threads (0: torch default)")
     p.add_argument("--official", type=Path, default=OFFICIAL,
                    help="folder holding Wavelet_Policy/ and diffusion_policy/ "
@@ -698,9 +689,9 @@ def parser() -> argparse.ArgumentParser:
                    help="time only the wpjax cases (no torch needed)")
     p.add_argument("--wpjax-subprocess", action="store_true", dest="wpjax_subprocess",
                    help="with --also-wpjax: run the wpjax cases in a child process")
-    p.add_argument("--wpjax-chunk", type=positive_int, default=20, dest="wpjax_chunk",
+    p.add_argument("--wpjax-chunk", type=cli.positive_int, default=20, dest="wpjax_chunk",
                    help="wpjax optimiser steps per timed chunk (bench.train --chunk)")
-    p.add_argument("--wpjax-repeats", type=positive_int, default=5, dest="wpjax_repeats",
+    p.add_argument("--wpjax-repeats", type=cli.positive_int, default=5, dest="wpjax_repeats",
                    help="wpjax timed chunks, median kept (bench.train --repeats)")
     p.add_argument("--merge", type=Path, nargs="+", default=None,
                    help="no run: merge these bench_torch.json (or bench_train.json) files into "
@@ -772,7 +763,7 @@ def merge(files: list[Path]) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     """Run and print (optionally save) the tables."""
-    user_errors_exit("python -m experiments.bench.official", lambda: _main(argv))
+    cli.user_errors_exit("python -m experiments.bench.official", lambda: _main(argv))
 
 
 def _main(argv: list[str] | None) -> None:

@@ -45,19 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.cli import (
-    EPILOG,
-    ArgumentParser,
-    add_sampling_flags,
-    bench_preset_flag,
-    nonneg_int,
-    positive_float,
-    positive_int,
-    retired_flags,
-    sampling_options,
-    trunk_flag,
-    user_errors_exit,
-)
+from experiments import cli
 
 ENV_ID = "gym_pusht/PushT-v0"
 MAX_STEPS = 300
@@ -266,7 +254,7 @@ def run(args: argparse.Namespace) -> dict:
         # jax only for the DP rows: the env workers import this module without it
         from experiments.bench.harness import DP_TRUNKS, dp_policy
 
-        options = sampling_options(args, sampler=sampler, denoising_steps=steps)
+        options = cli.sampling_options(args, sampler=sampler, denoising_steps=steps)
         policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {args.preset} {sampler}-{steps}"
@@ -324,35 +312,35 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.original_env",
-                                description=__doc__, epilog=EPILOG,
-                                formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--processes", type=positive_int, nargs="+", default=[os.cpu_count() or 1],
+    p = cli.ArgumentParser(prog="python -m experiments.bench.original_env",
+                           description=__doc__, epilog=cli.EPILOG,
+                           formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--processes", type=cli.positive_int, nargs="+", default=[os.cpu_count() or 1],
                    help=f"worker process counts to measure (default: cores = {os.cpu_count()})")
-    p.add_argument("--episodes", type=positive_int, default=10,
+    p.add_argument("--episodes", type=cli.positive_int, default=10,
                    help="episodes per process (default 10; each up to 300 steps)")
     p.add_argument("--policies", nargs="*", choices=["random", "heuristic"],
                    default=["random", "heuristic"],
                    help="fixed policies (default: both; `--policies` alone: none)")
-    p.add_argument("--dp-envs", type=positive_int, nargs="+", default=[os.cpu_count() or 1],
+    p.add_argument("--dp-envs", type=cli.positive_int, nargs="+", default=[os.cpu_count() or 1],
                    dest="dp_envs", help="envs (= processes) of the DP rows (default: cores)")
-    p.add_argument("--dp-env-steps", type=positive_int, default=96, dest="dp_env_steps",
+    p.add_argument("--dp-env-steps", type=cli.positive_int, default=96, dest="dp_env_steps",
                    help="timed control steps per env of the DP rows (after one warm-up call; "
                         "default 96)")
-    bench_preset_flag(p, "DP policy of the DP rows")
-    trunk_flag(p)
+    cli.bench_preset_flag(p, "DP policy of the DP rows")
+    cli.trunk_flag(p)
     # --samplers: the DP rows, one per sampler (none by default: fixed policies only)
-    add_sampling_flags(p, samplers=[], retired_prefix="--dp-")
-    retired_flags(p, {"--dp-quick": "now --preset quick", "--dp-trunk": "now --trunk",
-                      "--dp-steps": "now --dp-env-steps"})
+    cli.add_sampling_flags(p, samplers=[], retired_prefix="--dp-")
+    cli.retired_flags(p, {"--dp-quick": "now --preset quick", "--dp-trunk": "now --trunk",
+                          "--dp-steps": "now --dp-env-steps"})
     p.add_argument("--obs-type", default="environment_state_agent_pos", dest="obs_type",
                    choices=["environment_state_agent_pos", "state"],
                    help="gym-pusht obs_type (default: T keypoints + agent, the low-dim input)")
-    p.add_argument("--seed", type=nonneg_int, default=0,
+    p.add_argument("--seed", type=cli.nonneg_int, default=0,
                    help="base seed of resets and random actions (default 0)")
     p.add_argument("--start-method", default="spawn", dest="start_method",
                    choices=["spawn", "forkserver", "fork"], help="multiprocessing start method")
-    p.add_argument("--timeout", type=positive_float, default=1800.0,
+    p.add_argument("--timeout", type=cli.positive_float, default=1800.0,
                    help="seconds to wait for each worker's result (default 1800)")
     p.add_argument("--out", type=Path, default=None,
                    help="folder for bench_pusht_original.{md,json}")
@@ -361,7 +349,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Run and print (optionally save) the table."""
-    user_errors_exit("python -m experiments.bench.original_env", lambda: _main(argv))
+    cli.user_errors_exit("python -m experiments.bench.original_env", lambda: _main(argv))
 
 
 def _main(argv: list[str] | None) -> None:

@@ -44,6 +44,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from experiments import cli
 from experiments.bench.harness import (
     benchmark_main,
     device_label,
@@ -53,16 +54,6 @@ from experiments.bench.harness import (
     sampling_text,
     time_calls,
     timed,
-)
-from experiments.cli import (
-    EPILOG,
-    ArgumentParser,
-    add_sampling_flags,
-    bench_preset_flag,
-    positive_int,
-    retired_flags,
-    sampling_options,
-    trunk_flag,
 )
 
 OBS_DIM = 20  # Push-T's keypoint observation (envs.pusht.PushT.observation_size)
@@ -175,8 +166,8 @@ def run(args: argparse.Namespace) -> dict:
     params = None
     for sampler, steps in args.samplers:
         for impl in args.attn_impl:
-            options = sampling_options(args, sampler=sampler, denoising_steps=steps,
-                                       attn_impl=impl)
+            options = cli.sampling_options(args, sampler=sampler, denoising_steps=steps,
+                                           attn_impl=impl)
             policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
             for b in args.batch:
                 key = jax.random.PRNGKey(b)
@@ -246,16 +237,16 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.policy", description=__doc__,
-                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--batch", type=positive_int, nargs="+", default=[1, 16, 128, 1024, 8192],
+    p = cli.ArgumentParser(prog="python -m experiments.bench.policy", description=__doc__,
+                           epilog=cli.EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--batch", type=cli.positive_int, nargs="+", default=[1, 16, 128, 1024, 8192],
                    help="windows per policy call (default 1 16 128 1024 8192)")
-    p.add_argument("--repeats", type=positive_int, default=20,
+    p.add_argument("--repeats", type=cli.positive_int, default=20,
                    help="timed calls per case after the untimed first one (default 20)")
-    bench_preset_flag(p, "policy")
-    trunk_flag(p)
-    add_sampling_flags(p, samplers=["ddim-10"], attn_impls=True, retired_prefix="--")
-    retired_flags(p, {"--quick": "now --preset quick"})
+    cli.bench_preset_flag(p, "policy")
+    cli.trunk_flag(p)
+    cli.add_sampling_flags(p, samplers=["ddim-10"], attn_impls=True, retired_prefix="--")
+    cli.retired_flags(p, {"--quick": "now --preset quick"})
     p.add_argument("--xla-options", type=parse_xla_options, nargs="+", default=[{}],
                    metavar="SET",
                    help="sets of XLA compiler options to time, each `default` or "
@@ -263,7 +254,7 @@ def parser() -> argparse.ArgumentParser:
                         "xla_gpu_enable_cublaslt=true), each compiled as its own program in "
                         "this process; a set XLA rejects gives a row with its error "
                         "(default: default)")
-    p.add_argument("--rounds", type=positive_int, default=1,
+    p.add_argument("--rounds", type=cli.positive_int, default=1,
                    help="interleaved rounds of --repeats calls per option set, so that a drift "
                         "in the device's speed falls on every set alike (default 1)")
     p.add_argument("--out", type=Path, default=None, help="folder for bench_policy.{md,json}")

@@ -33,6 +33,7 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
+from experiments import cli
 from experiments.bench.harness import (
     benchmark_main,
     device_label,
@@ -50,16 +51,6 @@ from experiments.bench.profiling import (
     row_markdown,
     step_row,
     traced_run,
-)
-from experiments.cli import (
-    EPILOG,
-    ArgumentParser,
-    add_sampling_flags,
-    bench_preset_flag,
-    positive_int,
-    retired_flags,
-    sampling_options,
-    trunk_flag,
 )
 from wpjax.evaluate import make_rollout
 
@@ -109,7 +100,7 @@ def run(args: argparse.Namespace) -> dict:
     env = P.PushT()
     rows, params = [], None
     for sampler, n_steps in args.samplers:
-        options = sampling_options(args, sampler=sampler, denoising_steps=n_steps)
+        options = cli.sampling_options(args, sampler=sampler, denoising_steps=n_steps)
         policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
@@ -141,17 +132,17 @@ def to_markdown(result: dict, top: int = 14) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.profile_eval",
-                                description=__doc__, epilog=EPILOG,
-                                formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--n-envs", type=positive_int, nargs="+", default=[16384], dest="n_envs",
+    p = cli.ArgumentParser(prog="python -m experiments.bench.profile_eval",
+                           description=__doc__, epilog=cli.EPILOG,
+                           formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n-envs", type=cli.positive_int, nargs="+", default=[16384], dest="n_envs",
                    help="parallel env counts, each profiled (default 16384)")
-    p.add_argument("--env-steps", type=positive_int, default=16, dest="env_steps",
+    p.add_argument("--env-steps", type=cli.positive_int, default=16, dest="env_steps",
                    help="control steps in the traced rollout (default 16: two policy calls)")
-    bench_preset_flag(p, "policy")
-    trunk_flag(p)
-    add_sampling_flags(p, samplers=["ddim-10"], retired_prefix="--")
-    retired_flags(p, {"--quick": "now --preset quick", "--steps": "now --env-steps"})
+    cli.bench_preset_flag(p, "policy")
+    cli.trunk_flag(p)
+    cli.add_sampling_flags(p, samplers=["ddim-10"], retired_prefix="--")
+    cli.retired_flags(p, {"--quick": "now --preset quick", "--steps": "now --env-steps"})
     add_trace_flags(p, "the rollout as bench.eval runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
     return p

@@ -33,6 +33,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from experiments import cli
 from experiments.bench.harness import (
     benchmark_main,
     compile_train_chunks,
@@ -52,14 +53,6 @@ from experiments.bench.profiling import (
     step_row,
     traced_run,
     without_command_buffers,
-)
-from experiments.cli import (
-    EPILOG,
-    ArgumentParser,
-    bench_preset_flag,
-    positive_int,
-    retired_flags,
-    trunks_flag,
 )
 from wpjax.train import make_train
 
@@ -136,14 +129,14 @@ def to_markdown(result: dict, top: int = 12) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.profile_train",
-                                description=__doc__, epilog=EPILOG,
-                                formatter_class=argparse.RawTextHelpFormatter)
-    bench_preset_flag(p)
-    p.add_argument("--chunk", type=positive_int, default=20,
+    p = cli.ArgumentParser(prog="python -m experiments.bench.profile_train",
+                           description=__doc__, epilog=cli.EPILOG,
+                           formatter_class=argparse.RawTextHelpFormatter)
+    cli.bench_preset_flag(p)
+    p.add_argument("--chunk", type=cli.positive_int, default=20,
                    help="optimiser steps in the traced chunk (bench.train's default, 20)")
-    trunks_flag(p)
-    retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks"})
+    cli.trunks_flag(p)
+    cli.retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks"})
     p.add_argument("--conv-impl", choices=["conv", "matmul"], default=None, dest="conv_impl",
                    help="dilated-conv implementation of the wavelet trunks (default: the presets')")
     add_trace_flags(p, "the step as bench.train runs it")

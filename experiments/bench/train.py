@@ -21,20 +21,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from experiments import cli
 from experiments.bench.harness import (
     benchmark_main,
     device_label,
     selected_train_cases,
     time_train_case,
     with_conv_impl,
-)
-from experiments.cli import (
-    EPILOG,
-    ArgumentParser,
-    bench_preset_flag,
-    positive_int,
-    retired_flags,
-    trunks_flag,
 )
 
 
@@ -82,16 +75,16 @@ def to_markdown(result: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = ArgumentParser(prog="python -m experiments.bench.train", description=__doc__,
-                                epilog=EPILOG, formatter_class=argparse.RawTextHelpFormatter)
-    bench_preset_flag(p)
-    p.add_argument("--chunk", type=positive_int, default=20,
+    p = cli.ArgumentParser(prog="python -m experiments.bench.train", description=__doc__,
+                           epilog=cli.EPILOG, formatter_class=argparse.RawTextHelpFormatter)
+    cli.bench_preset_flag(p)
+    p.add_argument("--chunk", type=cli.positive_int, default=20,
                    help="optimiser steps per timed chunk (default 20)")
-    p.add_argument("--repeats", type=positive_int, default=5,
+    p.add_argument("--repeats", type=cli.positive_int, default=5,
                    help="timed chunks (median is kept; default 5)")
-    trunks_flag(p)
-    retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks"})
-    p.add_argument("--seeds", type=positive_int, default=1,
+    cli.trunks_flag(p)
+    cli.retired_flags(p, {"--quick": "now --preset quick", "--only": "now --trunks"})
+    p.add_argument("--seeds", type=cli.positive_int, default=1,
                    help="seeds vmapped in one program, as in training (default 1)")
     p.add_argument("--conv-impl", nargs="+", choices=["conv", "matmul"], default=None,
                    dest="conv_impl",
