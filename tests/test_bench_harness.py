@@ -57,15 +57,19 @@ def test_sampling_flags_reach_the_policy_under_their_field_names(tool):
             parser.parse_args([gone, "x"] if gone != "--full-horizon" else [gone])
 
 
-def test_sampling_flags_that_conflict_are_one_usage_error():
+def test_sampling_flags_that_conflict_are_one_line_errors(user_error):
     args = bench_eval.parser().parse_args(["--ddim-eta", "0.5"])
     assert cli.sampling_options(args, sampler="ddim", denoising_steps=2).ddim_eta == 0.5
     with pytest.raises(cli.UsageError, match=r"^--ddim-eta 0.5: ddim_eta=0.5 applies to "
                                              r"sampler='ddim' only"):
         cli.sampling_options(args, sampler="ddpm", denoising_steps=2)
-    wavelet = cli.sampling_options(bench_eval.parser().parse_args(["--condition-cache"]))
-    with pytest.raises(ValueError, match="condition_cache=True needs a DP-T"):
-        harness.dp_policy("quick", wavelet, params={}, trunk="dp-wavelet")
+    # the trunk rejects the option: one line from the tool, before anything is timed
+    err = user_error(bench_eval.main, ["--preset", "quick", "--trunk", "dp-wavelet",
+                                       "--condition-cache", "--n-envs", "2"])
+    assert ("--condition-cache (--trunk dp-wavelet, ddim-10): sampling.condition_cache=True "
+            "needs a DP-T trunk") in err
+    err = user_error(bench_policy.main, ["--preset", "quick", "--samplers", "ddim-1000"])
+    assert "sampling.denoising_steps must be in [1, num_train_timesteps=100]" in err
 
 
 def test_bench_eval_trunk_picks_the_policy_in_the_loop():

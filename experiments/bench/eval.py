@@ -37,7 +37,7 @@ from experiments.bench.harness import (
     benchmark_main,
     device_label,
     dp_label,
-    dp_policy,
+    dp_policy_of_flags,
     rollout_throughput,
     sampling_record,
     sampling_text,
@@ -51,8 +51,8 @@ def run(args: argparse.Namespace) -> dict:
     rows = []
     params = None
     for sampler, steps in args.samplers:
-        options = cli.sampling_options(args, sampler=sampler, denoising_steps=steps)
-        policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
+        policy, params, options = dp_policy_of_flags(args, params, sampler=sampler,
+                                                     denoising_steps=steps)
         for n in args.n_envs:
             if sampler == "ddpm" and steps > 10 and n > args.max_envs_ddpm:
                 continue

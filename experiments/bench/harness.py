@@ -6,7 +6,8 @@
   trunks at the `--preset`'s size, paper or quick), `synthetic_dataset`, `with_conv_impl`,
   `time_train_case`, and the engine's own jitted program lowered or compiled for a given
   state (`lower_train_chunks`, `compile_train_chunks`).
-- Evaluation: the diffusion policy in the loop (`DP_TRUNKS`, `dp_policy`, `dp_label`), the
+- Evaluation: the diffusion policy in the loop (`DP_TRUNKS`, `dp_config`, `dp_policy`,
+  `dp_policy_of_flags`, `dp_label`), the
   sampling options a table records (`sampling_record`, `sampling_text`) and
   `rollout_throughput` (MJX env steps/s with and without it).
 - Reporting: `device_label`, `report_benchmark`, `benchmark_main`.
@@ -27,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cli import user_errors_exit
+from experiments import cli
 from experiments.rundir import run_info, save_json
 from wpjax import data as wdata
 from wpjax.algos import bet, diffusion
@@ -199,24 +200,45 @@ DP_TRUNKS = {
 }
 
 
+def dp_config(preset: str, options: SamplingOptions,
+              trunk: str = "dp-t") -> diffusion.DiffusionConfig:
+    """The config of `dp_policy`: DP-T or DP-Wavelet at the paper's Push-T size for
+    `preset="paper"` (the quick one for "quick"), sampling with `options`; a ValueError when
+    the trunk cannot sample so (e.g. `condition_cache=True` with DP-Wavelet)."""
+    if trunk not in DP_TRUNKS:
+        raise ValueError(f"trunk must be one of {sorted(DP_TRUNKS)}, got {trunk!r}")
+    _, quick_cfg, paper_cfg = DP_TRUNKS[trunk]
+    base = quick_cfg() if _check_preset(preset) else paper_cfg()
+    return base.with_sampling(options)
+
+
 def dp_policy(preset: str, options: SamplingOptions, params: dict | None = None,
               trunk: str = "dp-t") -> tuple[Policy, dict]:
-    """A diffusion policy (DP-T or DP-Wavelet, at the paper's Push-T size for
-    `preset="paper"`, the quick one for "quick") sampling with `options`, and its params.
+    """A diffusion policy (`dp_config(preset, options, trunk)`) and its params.
 
     Freshly initialised on a few synthetic episodes (for its normaliser) unless `params` is
     given: throughput does not depend on the weights, and the samplers share one network, so
     pass the first call's params to the next.
     """
-    if trunk not in DP_TRUNKS:
-        raise ValueError(f"trunk must be one of {sorted(DP_TRUNKS)}, got {trunk!r}")
-    _, quick_cfg, paper_cfg = DP_TRUNKS[trunk]
-    base = quick_cfg() if _check_preset(preset) else paper_cfg()
-    policy = diffusion.make_policy(base.with_sampling(options))
+    policy = diffusion.make_policy(dp_config(preset, options, trunk))
     if params is None:
         ds = synthetic_dataset(20, 2, episodes=4, length=40)
         params = policy.init(jax.random.PRNGKey(0), ds)
     return policy, params
+
+
+def dp_policy_of_flags(args: argparse.Namespace, params: dict | None = None,
+                       **fields: Any) -> tuple[Policy, dict, SamplingOptions]:
+    """`dp_policy` of a tool's flags (`--preset`, `--trunk`, the sampling flags) and `fields`
+    (e.g. the sampler being timed) -> (policy, params, its SamplingOptions). A combination
+    that the options or the trunk reject is a `UsageError` naming the flags."""
+    options = cli.sampling_options(args, **fields)
+    flags = (f"{cli.given_sampling_flags(args)} (--trunk {args.trunk}, "
+             f"{options.sampler}-{options.denoising_steps})")
+    with cli.user_errors(flags):
+        dp_config(args.preset, options, args.trunk)
+    policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
+    return policy, params, options
 
 
 def dp_label(trunk: str, preset: str, params: dict) -> str:
@@ -335,4 +357,4 @@ def benchmark_main(
         report_benchmark(name, to_markdown(result), result, args.out, t0=t0)
         return result
 
-    return user_errors_exit(p.prog, go)
+    return cli.user_errors_exit(p.prog, go)

@@ -252,10 +252,10 @@ def run(args: argparse.Namespace) -> dict:
     params = None
     for sampler, steps in args.samplers:
         # jax only for the DP rows: the env workers import this module without it
-        from experiments.bench.harness import DP_TRUNKS, dp_policy
+        from experiments.bench.harness import DP_TRUNKS, dp_policy_of_flags
 
-        options = cli.sampling_options(args, sampler=sampler, denoising_steps=steps)
-        policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
+        policy, params, options = dp_policy_of_flags(args, params, sampler=sampler,
+                                                     denoising_steps=steps)
         name = DP_TRUNKS[args.trunk][0]
         label = f"{name} {args.preset} {sampler}-{steps}"
         if options.words():

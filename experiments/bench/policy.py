@@ -49,7 +49,7 @@ from experiments.bench.harness import (
     benchmark_main,
     device_label,
     dp_label,
-    dp_policy,
+    dp_policy_of_flags,
     sampling_record,
     sampling_text,
     time_calls,
@@ -166,9 +166,8 @@ def run(args: argparse.Namespace) -> dict:
     params = None
     for sampler, steps in args.samplers:
         for impl in args.attn_impl:
-            options = cli.sampling_options(args, sampler=sampler, denoising_steps=steps,
-                                           attn_impl=impl)
-            policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
+            policy, params, options = dp_policy_of_flags(
+                args, params, sampler=sampler, denoising_steps=steps, attn_impl=impl)
             for b in args.batch:
                 key = jax.random.PRNGKey(b)
                 if option_sets == [{}] and args.rounds == 1:

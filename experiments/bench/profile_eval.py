@@ -38,7 +38,7 @@ from experiments.bench.harness import (
     benchmark_main,
     device_label,
     dp_label,
-    dp_policy,
+    dp_policy_of_flags,
     sampling_record,
     sampling_text,
 )
@@ -100,8 +100,8 @@ def run(args: argparse.Namespace) -> dict:
     env = P.PushT()
     rows, params = [], None
     for sampler, n_steps in args.samplers:
-        options = cli.sampling_options(args, sampler=sampler, denoising_steps=n_steps)
-        policy, params = dp_policy(args.preset, options, params, trunk=args.trunk)
+        policy, params, options = dp_policy_of_flags(args, params, sampler=sampler,
+                                                     denoising_steps=n_steps)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
