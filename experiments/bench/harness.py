@@ -298,7 +298,10 @@ def rollout_throughput(
         s, _ = jax.lax.scan(body, s, None, length=n_steps)
         return s.obs
 
-    with_policy = make_rollout(env, policy, n_envs=n_envs, max_steps=n_steps, success_key=None)
+    # no success key and no final info: the program times the rollout itself, whatever the
+    # env's eval_spec asks for
+    with_policy = make_rollout(env, policy, n_envs=n_envs, max_steps=n_steps, success_key=None,
+                               final_info_keys=())
     t_env = time_calls(lambda: bare_env(key), repeats)["min_s"] if env_only else float("nan")
     t_pol = time_calls(lambda: with_policy(params, key).length, repeats)["min_s"]
     steps = float(n_envs * n_steps)

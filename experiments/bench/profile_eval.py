@@ -82,7 +82,8 @@ def rollout_keys(name: str | None, op: str, depth: int) -> dict[str, str]:
 def profile_rollout(env, policy, params, *, n_envs: int, steps: int, depth: int,
                     trace_dir: str | None) -> dict:
     """Compile, warm up and trace one rollout of `steps` control steps; breakdowns per step."""
-    fn = make_rollout(env, policy, n_envs=n_envs, max_steps=steps, success_key=None)
+    fn = make_rollout(env, policy, n_envs=n_envs, max_steps=steps, success_key=None,
+                      final_info_keys=())  # bench.eval's program (harness.rollout_throughput)
     key = jax.random.PRNGKey(1)
     # compiled once; the executable that runs is the one whose optimised HLO names its kernels
     # (all Records are returned, so nothing is dead code)
