@@ -2,7 +2,7 @@
 
     python -m experiments.bench.profile_eval                        # DP-T DDIM-10, 16,384 envs
     python -m experiments.bench.profile_eval --n-envs 4096 --samplers ddim-10 ddpm-100
-    python -m experiments.bench.profile_eval --quick --n-envs 8 --steps 8   # tiny CPU check
+    python -m experiments.bench.profile_eval --preset quick --n-envs 8 --env-steps 8   # CPU
 
 For each (envs, sampler) the program `bench.eval` times (`wpjax.evaluate.make_rollout`: Push-T
 with DP-T, or with `--trunk dp-wavelet` DP-Wavelet, at the paper's size in the loop, policy
@@ -33,7 +33,15 @@ from pathlib import Path
 import jax
 
 from envs import pusht as P
-from experiments.bench.harness import benchmark_main, device_label, dp_label, dp_policy
+from experiments import cli
+from experiments.bench.harness import (
+    benchmark_main,
+    device_label,
+    dp_label,
+    dp_policy_of_flags,
+    sampling_record,
+    sampling_text,
+)
 from experiments.bench.profiling import (
     add_trace_flags,
     breakdown,
@@ -43,13 +51,6 @@ from experiments.bench.profiling import (
     row_markdown,
     step_row,
     traced_run,
-)
-from experiments.cli import (
-    numerics_flags,
-    numerics_label_of,
-    sampler_arg,
-    sampling_numerics,
-    trunk_flag,
 )
 from wpjax.evaluate import make_rollout
 
@@ -81,7 +82,8 @@ def rollout_keys(name: str | None, op: str, depth: int) -> dict[str, str]:
 def profile_rollout(env, policy, params, *, n_envs: int, steps: int, depth: int,
                     trace_dir: str | None) -> dict:
     """Compile, warm up and trace one rollout of `steps` control steps; breakdowns per step."""
-    fn = make_rollout(env, policy, n_envs=n_envs, max_steps=steps, success_key=None)
+    fn = make_rollout(env, policy, n_envs=n_envs, max_steps=steps, success_key=None,
+                      final_info_keys=())  # bench.eval's program (harness.rollout_throughput)
     key = jax.random.PRNGKey(1)
     # compiled once; the executable that runs is the one whose optimised HLO names its kernels
     # (all Records are returned, so nothing is dead code)
@@ -99,12 +101,12 @@ def run(args: argparse.Namespace) -> dict:
     env = P.PushT()
     rows, params = [], None
     for sampler, n_steps in args.samplers:
-        policy, params = dp_policy(args.quick, sampler, n_steps, params, trunk=args.trunk,
-                                   **sampling_numerics(args))
+        policy, params, options = dp_policy_of_flags(args, params, sampler=sampler,
+                                                     denoising_steps=n_steps)
         for n in args.n_envs:
             case = f"{sampler}-{n_steps}-{n}"
             tdir = str(Path(args.trace_dir) / case) if args.trace_dir else None
-            r = profile_rollout(env, policy, params, n_envs=n, steps=args.steps,
+            r = profile_rollout(env, policy, params, n_envs=n, steps=args.env_steps,
                                 depth=args.depth, trace_dir=tdir)
             r["sampler"] = f"{sampler}-{n_steps}"
             rows.append(r)
@@ -113,15 +115,15 @@ def run(args: argparse.Namespace) -> dict:
                   f"{r['kernel_ms_per_step']:.2f} ms ({100 * pol / r['kernel_ms_per_step']:.0f}% "
                   f"policy)", flush=True)
     return {"device": device_label(),
-            "policy": dp_label(args.trunk, args.quick, params),
-            **sampling_numerics(args),
+            "policy": dp_label(args.trunk, args.preset, params),
+            "sampling": sampling_record(options),
             "command_buffers": bool(args.command_buffers), "rows": rows}
 
 
 def to_markdown(result: dict, top: int = 14) -> str:
     """Per (envs, sampler): a summary line (per control step of all envs) and the part, module
     and primitive tables."""
-    numerics = numerics_label_of(result)
+    numerics = sampling_text(result["sampling"])
     lines = [f"Device {result['device']}, policy {result['policy']} ({numerics})", ""]
     for r in result["rows"]:
         lines += row_markdown(f"{r['n_envs']} envs, {r['sampler']}", r,
@@ -131,16 +133,17 @@ def to_markdown(result: dict, top: int = 14) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Command-line flags."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--n-envs", type=int, nargs="+", default=[16384], dest="n_envs",
-                   help="parallel env counts (default 16384)")
-    p.add_argument("--samplers", type=sampler_arg, nargs="+", default=[("ddim", 10)],
-                   help="e.g. ddim-10 ddpm-100 (default ddim-10)")
-    p.add_argument("--steps", type=int, default=16,
+    p = cli.ArgumentParser(prog="python -m experiments.bench.profile_eval",
+                           description=__doc__, epilog=cli.EPILOG,
+                           formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n-envs", type=cli.positive_int, nargs="+", default=[16384], dest="n_envs",
+                   help="parallel env counts, each profiled (default 16384)")
+    p.add_argument("--env-steps", type=cli.positive_int, default=16, dest="env_steps",
                    help="control steps in the traced rollout (default 16: two policy calls)")
-    p.add_argument("--quick", action="store_true", help="tiny policy instead of the paper's")
-    trunk_flag(p, "--trunk")
-    numerics_flags(p)
+    cli.bench_preset_flag(p, "policy")
+    cli.trunk_flag(p)
+    cli.add_sampling_flags(p, samplers=["ddim-10"], retired_prefix="--")
+    cli.retired_flags(p, {"--quick": "now --preset quick", "--steps": "now --env-steps"})
     add_trace_flags(p, "the rollout as bench.eval runs it")
     p.add_argument("--out", type=Path, default=None, help="folder for profile_eval.{md,json}")
     return p
