@@ -3,7 +3,7 @@
     python -m experiments.pusht                      # quick preset: 2-core CPU, ~10 minutes
     python -m experiments.pusht --preset gpu --out runs/pusht-gpu --max-seconds 530 --resume
     python -m experiments.pusht --preset cpu --out runs/pusht-cpu     # the table on a CPU
-    python -m experiments.pusht eval --run runs/pusht-gpu --eval-sampler ddim-10
+    python -m experiments.pusht eval --run runs/pusht-gpu --sampler ddim-10
     python -m experiments.pusht collect --n-demos 200 --data demos.npz
     python -m experiments.pusht --zarr pusht_cchi_v7_replay.zarr   # train on DP's original demos
 
@@ -49,8 +49,9 @@ from experiments.tables import Cell, Table
 from wpjax import data as wdata
 from wpjax import viz
 from wpjax.algos import diffusion
+from wpjax.errors import UserError
 from wpjax.nn import DPWaveletConfig, TDiffConfig
-from wpjax.nn.blocks import GELUS
+from wpjax.sampling import SamplingOptions
 from wpjax.train import TrainConfig
 
 METHOD_NAMES = {"dp_t": "DP-Transformer", "dp_wavelet": "DP-Wavelet"}
@@ -69,21 +70,17 @@ class PushTPreset:
     train: TrainConfig
     n_eval_envs: int  # random starts per seed
     n_protocol: int = 50  # the original protocol's starts per seed
-    eval_sampler: str = "ddim"
-    eval_steps: int = 10
-    eval_dtype: str | None = None  # DiffusionConfig.inference_dtype of the evaluation (None: f32)
-    # DiffusionConfig.inference_gelu of the evaluation, for the trunks that have a `gelu` field
-    # (DP-T, DP-Wavelet; None: the trained erf form)
-    eval_gelu: str | None = None
+    # how the evaluation samples every method (its `gelu` only where the trunk has the field)
+    eval_sampling: SamplingOptions = SamplingOptions(sampler="ddim", denoising_steps=10)
     precompile: bool = False  # compile the evaluation programs while training runs (GPU)
     expert_batch: int = 32
     n_record: int = 4
     # learning curves (experiments.protocol): every `curve_every` steps (and at the last) the
-    # EMA params on `n_curve_envs` random starts per seed with the curve sampler; None: none
+    # EMA params on `n_curve_envs` random starts per seed, sampled with `eval_sampling` but
+    # the curve's sampler and steps; None: no curve
     curve_every: int | None = None
     n_curve_envs: int = 256
-    curve_sampler: str = "ddim"
-    curve_steps: int = 10
+    curve_sampler: tuple[str, int] = ("ddim", 10)
     # also evaluate each trained policy on the original env (gym-pusht), the protocol's starts
     original_env: bool = False
     budget: protocol.Budget | None = None  # the table presets' time budget (gpu, cpu)
@@ -115,8 +112,7 @@ def quick() -> PushTPreset:
         ),
         n_eval_envs=64,
         n_protocol=50,
-        eval_sampler="ddim",
-        eval_steps=10,
+        eval_sampling=SamplingOptions(sampler="ddim", denoising_steps=10),
         expert_batch=8,
         n_record=2,
     )
@@ -131,8 +127,7 @@ def paper(steps: int = 100_000) -> PushTPreset:
         train=TrainConfig.dp_pusht(steps=steps),
         n_eval_envs=1000,
         n_protocol=50,
-        eval_sampler="ddpm",
-        eval_steps=100,
+        eval_sampling=SamplingOptions(sampler="ddpm", denoising_steps=100),
         expert_batch=256,
         n_record=4,
     )
@@ -206,15 +201,13 @@ def gpu(steps: int = GPU_STEPS) -> PushTPreset:
         train=train,
         n_eval_envs=1000,
         n_protocol=50,
-        eval_sampler="ddpm",
-        eval_steps=100,
+        eval_sampling=SamplingOptions(sampler="ddpm", denoising_steps=100),
         precompile=True,
         expert_batch=256,
         n_record=4,
         curve_every=every,
         n_curve_envs=256,
-        curve_sampler="ddim",
-        curve_steps=10,
+        curve_sampler=("ddim", 10),
         original_env=True,
         budget=GPU_BUDGET,
     )
@@ -267,8 +260,9 @@ def cpu(steps: int = CPU_STEPS) -> PushTPreset:
                                 ckpt_every=every)
     return dataclasses.replace(
         q, name="cpu", n_demos=max(q.n_demos, 100), train=train, n_eval_envs=500,
-        n_protocol=50, eval_sampler="ddim", eval_steps=10, n_record=2, curve_every=every,
-        n_curve_envs=12, curve_sampler="ddim", curve_steps=10, original_env=True,
+        n_protocol=50, eval_sampling=SamplingOptions(sampler="ddim", denoising_steps=10),
+        n_record=2, curve_every=every, n_curve_envs=12, curve_sampler=("ddim", 10),
+        original_env=True,
         budget=CPU_BUDGET)
 
 
@@ -290,14 +284,12 @@ def tiny() -> PushTPreset:
                                   ckpt_every=2, ema=True),
         n_eval_envs=4,
         n_protocol=2,
-        eval_sampler="ddim",
-        eval_steps=2,
+        eval_sampling=SamplingOptions(sampler="ddim", denoising_steps=2),
         expert_batch=2,
         n_record=1,
         curve_every=2,
         n_curve_envs=3,
-        curve_sampler="ddim",
-        curve_steps=2,
+        curve_sampler=("ddim", 2),
     )
 
 
@@ -312,7 +304,9 @@ def load_or_collect(
 ) -> wdata.EpisodeDataset:
     """Demo dataset at `path`; collected with the scripted expert (and saved) when missing."""
     if path.exists():
-        ds = wdata.load_npz(path)
+        with cli.user_errors(f"--data {path}", "pass a demo .npz written by `python -m "
+                             "experiments.pusht collect`, or a new --data path to collect"):
+            ds = wdata.load_npz(path)
         if len(ds.episode_ends) < n_demos:
             raise SystemExit(
                 f"{path} holds {len(ds.episode_ends)} demos, fewer than the {n_demos} asked for; "
@@ -437,39 +431,35 @@ def evaluate_method(
 # ----------------------------------------------------------------------------- run
 
 
-def _eval_gelu(cfg: diffusion.DiffusionConfig, preset: PushTPreset) -> str | None:
-    """The evaluation's GELU form for `cfg`: `preset.eval_gelu` where the trunk has one."""
-    return preset.eval_gelu if hasattr(cfg.trunk, "gelu") else None
+def eval_config(cfg: diffusion.DiffusionConfig, preset: PushTPreset,
+                sampler: tuple[str, int] | None = None) -> diffusion.DiffusionConfig:
+    """`cfg` sampling as the evaluation does: `preset.eval_sampling`, its GELU form only where
+    the trunk has a `gelu` field; `sampler` (name, denoising steps) in place of its sampler
+    (the learning curves' cheaper one)."""
+    opts = preset.eval_sampling
+    if opts.gelu is not None and not hasattr(cfg.trunk, "gelu"):
+        opts = opts.replace(gelu=None)
+    if sampler is not None:
+        opts = opts.replace(sampler=sampler[0], denoising_steps=sampler[1])
+    return cfg.with_sampling(opts)
 
 
 def _eval_policy(cfg: diffusion.DiffusionConfig, preset: PushTPreset):
-    return diffusion.make_policy(dataclasses.replace(
-        cfg, sampler=preset.eval_sampler, num_inference_steps=preset.eval_steps,
-        inference_dtype=preset.eval_dtype, inference_gelu=_eval_gelu(cfg, preset)))
+    return diffusion.make_policy(eval_config(cfg, preset))
 
 
 def _sampler_name(preset: PushTPreset, cfg: diffusion.DiffusionConfig | None = None) -> str:
-    """'ddim-10', with an evaluation dtype 'ddim-10 bfloat16', with `cfg`'s evaluation GELU
-    'ddim-10 tanh-gelu' (also eval.npz's key)."""
-    name = f"{preset.eval_sampler}-{preset.eval_steps}"
-    name = f"{name} {preset.eval_dtype}" if preset.eval_dtype else name
-    gelu = _eval_gelu(cfg, preset) if cfg is not None else None
-    return f"{name} {gelu}-gelu" if gelu else name
-
-
-def _eval_config(cfg: diffusion.DiffusionConfig, preset: PushTPreset,
-                 sampler: str | None = None, steps: int | None = None
-                 ) -> diffusion.DiffusionConfig:
-    """`cfg` with the evaluation's sampler (default the preset's) and sampling options."""
-    return dataclasses.replace(
-        cfg, sampler=sampler or preset.eval_sampler,
-        num_inference_steps=steps or preset.eval_steps, inference_dtype=preset.eval_dtype,
-        inference_gelu=_eval_gelu(cfg, preset))
+    """The evaluation's `SamplingOptions.label()`, for `cfg`'s trunk when given: 'ddim-10',
+    'ddim-10 bfloat16', 'ddim-10 tanh-gelu', ..."""
+    if cfg is None:
+        return preset.eval_sampling.label()
+    return eval_config(cfg, preset).sampling.label()
 
 
 def sampling_settings(cfg: diffusion.DiffusionConfig) -> dict[str, Any]:
-    """Every field of a diffusion config but its trunk: the sampler and its options (JSON)."""
-    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "trunk"}
+    """How `cfg` samples, as JSON: every `SamplingOptions` field (the rest of the config is
+    the training's, in the training fingerprint)."""
+    return dataclasses.asdict(cfg.sampling)
 
 
 def env_settings(env: P.PushT) -> dict[str, Any]:
@@ -482,7 +472,7 @@ def env_settings(env: P.PushT) -> dict[str, Any]:
 def budget_label(preset: PushTPreset, n_seeds: int, n_envs: int) -> str:
     """How a run's budget reads in its tables, e.g. 'gpu preset: 4000 steps, 3 seeds, 1000 +
     50 rollouts per seed (DDPM-100); reduced budget'."""
-    sampler = f"{preset.eval_sampler.upper()}-{preset.eval_steps}"
+    sampler = preset.eval_sampling.label().upper()
     label = (f"{preset.name} preset: {preset.train.steps} steps, {n_seeds} seeds, {n_envs} + "
              f"{preset.n_protocol} rollouts per seed ({sampler})")
     if preset.original_env:
@@ -516,7 +506,7 @@ def build_spec(
 
     def program(m: protocol.MethodRun) -> RolloutProgram:
         if m.key not in programs:
-            pol = diffusion.make_policy(_eval_config(m.policy.config, preset))
+            pol = diffusion.make_policy(eval_config(m.policy.config, preset))
             programs[m.key] = rollout_program(env, pol, starts, n_seeds=n_seeds,
                                               n_record=preset.n_record)
         return programs[m.key]
@@ -534,7 +524,7 @@ def build_spec(
         return {"env": env_settings(env), "eval_seed": eval_seed, "n_envs": n_envs,
                 "n_protocol": preset.n_protocol, "protocol_seed": PROTOCOL_SEED,
                 "n_record": preset.n_record,
-                "sampling": sampling_settings(_eval_config(m.policy.config, preset))}
+                "sampling": sampling_settings(eval_config(m.policy.config, preset))}
 
     evaluations = [protocol.Evaluation(
         name="eval", settings=eval_settings, run=run_eval, prepare=prepare,
@@ -545,7 +535,7 @@ def build_spec(
                                                         PROTOCOL_SEED + preset.n_protocol))
 
         def run_original(m: protocol.MethodRun, params: Any) -> dict[str, np.ndarray]:
-            pol = diffusion.make_policy(_eval_config(m.policy.config, preset))
+            pol = diffusion.make_policy(eval_config(m.policy.config, preset))
             return original_pusht.evaluate(pol, params, o_starts, key=k_original,
                                            processes=original_processes)
 
@@ -554,7 +544,7 @@ def build_spec(
                     original_pusht.versions(), "max_steps": original_pusht.MAX_STEPS,
                     "n_protocol": preset.n_protocol, "protocol_seed": PROTOCOL_SEED,
                     "eval_seed": eval_seed,
-                    "sampling": sampling_settings(_eval_config(m.policy.config, preset))}
+                    "sampling": sampling_settings(eval_config(m.policy.config, preset))}
 
         evaluations.append(protocol.Evaluation(
             name="original", settings=original_settings, run=run_original,
@@ -569,8 +559,7 @@ def build_spec(
         k_curve_policy = jax.random.fold_in(k_curve, 1)
 
         def curve(m: protocol.MethodRun, like: Any) -> protocol.EvaluateFn:
-            pol = diffusion.make_policy(_eval_config(m.policy.config, preset,
-                                                     preset.curve_sampler, preset.curve_steps))
+            pol = diffusion.make_policy(eval_config(m.policy.config, preset, preset.curve_sampler))
             prog = rollout_program(env, pol, c_starts, n_seeds=n_seeds)
             ready = prog.precompile(like, k_curve_policy) if preset.precompile else None
 
@@ -605,7 +594,7 @@ def build_spec(
             else "our MJX Push-T, Diffusion Policy's demos")
     curve_note = ("" if curve is None else
                   f" Learning curves: {preset.n_curve_envs} random starts per seed, "
-                  f"{preset.curve_sampler.upper()}-{preset.curve_steps}, every "
+                  f"{preset.curve_sampler[0].upper()}-{preset.curve_sampler[1]}, every "
                   f"{preset.curve_every} steps.")
     notes = (f"{what}; score = mean over rollouts of the episode's best clip(coverage / 0.95, "
              f"0, 1), success = coverage > 0.95 at some step; original_* = the original env "
@@ -710,13 +699,8 @@ def preset_from_args(args: argparse.Namespace) -> PushTPreset:
         preset = with_steps(preset, args.steps)
     if getattr(args, "n_demos", None) is not None:
         preset = dataclasses.replace(preset, n_demos=args.n_demos)
-    if args.eval_sampler is not None:
-        preset = dataclasses.replace(preset, eval_sampler=args.eval_sampler[0],
-                                     eval_steps=args.eval_sampler[1])
-    if args.eval_dtype is not None:
-        preset = dataclasses.replace(preset, eval_dtype=args.eval_dtype)
-    if args.eval_gelu is not None:
-        preset = dataclasses.replace(preset, eval_gelu=args.eval_gelu)
+    preset = dataclasses.replace(preset,
+                                 eval_sampling=cli.sampling_options(args, preset.eval_sampling))
     if getattr(args, "original_env", None) is not None:
         preset = dataclasses.replace(preset, original_env=args.original_env)
     return preset
@@ -745,7 +729,9 @@ def run(args: argparse.Namespace) -> Path:
     n_envs = _n_envs(args, preset)
     bundle_dir = protocol.check_bundle_dir(args.bundle, preset.name)
     if args.zarr is not None:
-        dataset = wdata.load_zarr(args.zarr)
+        with cli.user_errors(f"--zarr {args.zarr}", "pass Diffusion Policy's "
+                             "pusht_cchi_v7_replay.zarr folder"):
+            dataset = wdata.load_zarr(args.zarr)
     else:
         data_path = args.data or (rundir.RUNS / "pusht" / "demos" /
                                   f"expert-{preset.n_demos}-seed{args.data_seed}.npz")
@@ -768,27 +754,14 @@ def run(args: argparse.Namespace) -> Path:
     return run_dir
 
 
-def eval_flags(p: argparse.ArgumentParser) -> None:
-    """The evaluation flags of a run and of the eval command: --n-envs, --eval-seed,
-    --eval-sampler, --eval-dtype, --eval-gelu, --original-env."""
-    p.add_argument("--eval-sampler", type=cli.sampler_arg, default=None, dest="eval_sampler",
-                   help="evaluation sampler, e.g. ddpm-100 or ddim-10 (default: the preset's; "
-                        "paper and gpu: ddpm-100, DP's)")
-    p.add_argument("--eval-dtype", choices=[d for d in diffusion.INFERENCE_DTYPES if d],
-                   default=None, dest="eval_dtype",
-                   help="compute dtype of the policy network while evaluating (default "
-                        "float32; bfloat16 samples faster on a GPU and changes the numerics, "
-                        "docs/algorithms.md); with --resume only the evaluation reruns")
-    p.add_argument("--eval-gelu", choices=list(GELUS), default=None, dest="eval_gelu",
-                   help="GELU form of the DP-T and DP-Wavelet networks while evaluating: "
-                        "tanh, the approximation that samples faster on a GPU "
-                        "(DiffusionConfig.inference_gelu; default: the trained erf form); with "
-                        "--resume only the evaluation reruns")
+def original_env_flag(p: argparse.ArgumentParser) -> None:
+    """--original-env / --no-original-env (dest `original_env`; None: the preset's)."""
     p.add_argument("--original-env", action=argparse.BooleanOptionalAction, default=None,
                    dest="original_env",
                    help="also evaluate every trained policy on the original env (gym-pusht, "
                         "the protocol's starts, CPU worker processes; default: on for the gpu "
-                        "preset); skipped with a message when gym-pusht is not installed")
+                        "and cpu presets); skipped with a message when gym-pusht is not "
+                        "installed")
 
 
 def eval_command(argv: Sequence[str]) -> Path:
@@ -799,38 +772,53 @@ def eval_command(argv: Sequence[str]) -> Path:
         "wpjax.train.load) with other evaluation settings, without training; the tables go "
         "to <run>/evals/<tag>/ (or --out), never over the run's own files.")
     args = p.parse_args(list(argv))
-    doc = rundir.load_json(args.run / protocol.RUN_FILE) if (
-        args.run / protocol.RUN_FILE).is_file() else None
-    if doc is None:
-        raise SystemExit(f"--run {args.run}: not a table run directory (no {protocol.RUN_FILE})")
-    args.preset = doc["preset"]
-    preset = preset_from_args(args)
-    n_envs = _n_envs(args, preset)
-    keys = protocol.method_dirs(args.run)
-    spec = build_spec(preset, methods=keys or list(METHOD_NAMES), seeds=doc["seeds"],
-                      dataset=None, n_envs=n_envs, eval_seed=args.eval_seed,
-                      demos="dp" if doc["table_id"].endswith("-dp-demos") else "expert")
-    spec = dataclasses.replace(spec, table_id=doc["table_id"])
-    res = protocol.evaluate_run(spec, args.run, out_dir=args.out, bundle_dir=args.bundle)
-    return res.out_dir
+
+    def go() -> Path:
+        path = args.run / protocol.RUN_FILE
+        if not path.is_file():
+            raise cli.UsageError(f"--run {args.run}: not a table run directory (no "
+                                 f"{protocol.RUN_FILE}); pass the --out of a table run")
+        doc = rundir.load_json(path)
+        args.preset = doc["preset"]
+        preset = preset_from_args(args)
+        keys = protocol.method_dirs(args.run)
+        spec = build_spec(preset, methods=keys or list(METHOD_NAMES), seeds=doc["seeds"],
+                          dataset=None, n_envs=_n_envs(args, preset), eval_seed=args.eval_seed,
+                          demos="dp" if doc["table_id"].endswith("-dp-demos") else "expert")
+        spec = dataclasses.replace(spec, table_id=doc["table_id"])
+        try:
+            res = protocol.evaluate_run(spec, args.run, out_dir=args.out,
+                                        bundle_dir=args.bundle)
+        except UserError as e:
+            raise cli.UsageError(str(e)) from None
+        return res.out_dir
+
+    return cli.user_errors_exit(p.prog, go)
 
 
 def _eval_command_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--n-envs", type=int, default=None, dest="n_envs",
+    p.add_argument("--n-envs", type=cli.positive_int, default=None, dest="n_envs",
                    help="random starts per seed (default: the run's preset's)")
-    p.add_argument("--eval-seed", type=int, default=0, dest="eval_seed",
+    p.add_argument("--eval-seed", type=cli.nonneg_int, default=0, dest="eval_seed",
                    help="seed of the evaluation's random starts and sampling noise")
-    eval_flags(p)
-
-
+    cli.add_sampling_flags(p, sampler_default="the run's preset's")
+    original_env_flag(p)
 
 
 def parser() -> argparse.ArgumentParser:
     """CLI flags (shared ones from experiments.cli)."""
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m experiments.pusht", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS))],
+        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS),
+                                   methods=list(METHOD_NAMES))],
+        epilog="presets: quick = 2-core CPU in about 10 minutes (DDIM-10 evaluation); paper = "
+               "the paper's DP-T / DP-Wavelet on a GPU (DDPM-100, DP's); gpu = the table on "
+               "one H100 in <= 25 minutes (DDPM-100, the original env too); cpu = the table "
+               "on a 2-core CPU in <= 90 minutes (DDIM-10); tiny = the test suite's smoke run. "
+               "The sampling flags set how the evaluation samples; with --resume only the "
+               "evaluation reruns when they change. `python -m experiments.pusht eval --help`: "
+               "evaluate a run's checkpoints again. " + cli.EPILOG,
     )
     cli.add_demo_flags(
         p, demos="expert", default_data="runs/pusht/demos/expert-<n>-seed<k>.npz",
@@ -840,25 +828,51 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--zarr", type=Path, default=None,
                    help="train on Diffusion Policy's pusht_cchi_v7_replay.zarr instead")
-    eval_flags(p)
+    cli.add_sampling_flags(p, sampler_default="the preset's; quick and cpu ddim-10, paper and "
+                                              "gpu ddpm-100, DP's")
+    cli.retired_flags(p, {"--eval-sampler": "now --sampler", "--eval-dtype": "now --dtype",
+                          "--eval-gelu": "now --gelu"})
+    # the table protocol's flags
+    original_env_flag(p)
     protocol.add_table_flags(p)
     return p
 
 
+def check_args(args: argparse.Namespace) -> PushTPreset:
+    """The preset the flags ask for, and every evaluated method's config built from it, so
+    that a bad combination is a `cli.UsageError` before any training."""
+    preset = preset_from_args(args)
+    for method in args.methods or [m for m, _ in preset.policies]:
+        with cli.user_errors(cli.given_sampling_flags(args)):
+            eval_config(preset.policy_config(method), preset)
+    if args.zarr is not None and args.data is not None:
+        raise cli.UsageError("--zarr and --data both name the demos; pass one of them")
+    return preset
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of `python -m experiments.pusht`."""
+    """Entry point of `python -m experiments.pusht`: a user error (bad flag or file) is one
+    line and exit status 2. `python -m experiments.pusht eval ...` is `eval_command`."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["eval"]:
         eval_command(argv[1:])
         return
-    args = parser().parse_args(argv)
-    if args.command == "collect":
-        preset = PRESETS[args.preset]()
-        n = args.n_demos or preset.n_demos
-        cli.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
-            path, n, seed=args.data_seed, batch=preset.expert_batch))
-        return
-    run(args)
+    p = parser()
+    args = p.parse_args(argv)
+
+    def go() -> None:
+        preset = check_args(args)
+        if args.command == "collect":
+            n = args.n_demos or preset.n_demos
+            cli.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
+                path, n, seed=args.data_seed, batch=preset.expert_batch))
+            return
+        try:
+            run(args)
+        except UserError as e:  # a protocol or run-directory refusal: one line, the fix in it
+            raise cli.UsageError(str(e)) from None
+
+    cli.user_errors_exit(p.prog, go)
 
 
 if __name__ == "__main__":

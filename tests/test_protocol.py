@@ -37,7 +37,7 @@ def _dataset(seed: int = 0) -> wdata.EpisodeDataset:
 def _policy(width: int):
     trunk = TDiffConfig.quick(horizon=8, n_obs_steps=2, n_layer=1, n_head=1, n_emb=width)
     cfg = dataclasses.replace(diffusion.quick(), trunk=trunk, horizon=8, n_obs_steps=2,
-                              n_action_steps=4, num_inference_steps=2, sampler="ddim")
+                              n_action_steps=4).with_sampling(sampler="ddim", denoising_steps=2)
     return diffusion.make_policy(cfg)
 
 
