@@ -47,12 +47,14 @@ import jax
 import numpy as np
 
 from envs import kitchen as K
-from envs import kitchen_expert
+from envs import kitchen_expert, kitchen_tasks
+from envs.kitchen_tasks import order_counts
 from experiments import claims, cli, plots, protocol, rundir
 from experiments.tables import Cell, Table
 from wpjax import data as wdata
 from wpjax import stats
 from wpjax.algos import bet, vqbet
+from wpjax.errors import UserError
 from wpjax.evaluate import make_rollout
 from wpjax.nn import MinGPTConfig, WaveletConfig
 from wpjax.train import TrainConfig, epochs_to_steps
@@ -522,7 +524,9 @@ def load_or_collect(
 ) -> wdata.EpisodeDataset:
     """Demo dataset at `path` (first `n_demos` episodes); collected and saved when missing."""
     if path.exists():
-        ds = wdata.load_npz(path)
+        with cli.user_errors(f"--data {path}", "pass a demo .npz written by `python -m "
+                             "experiments.kitchen collect`, or a new --data path to collect"):
+            ds = wdata.load_npz(path)
         if ds.n_episodes < n_demos:
             raise SystemExit(f"{path} holds {ds.n_episodes} demos, fewer than the {n_demos} "
                              "asked for; delete it or pass --n-demos")
@@ -562,16 +566,11 @@ def n_train_windows(policy: Any, train: TrainConfig, ds: wdata.EpisodeDataset) -
 
 
 def seed_metrics(orders: np.ndarray) -> dict[str, np.ndarray]:
-    """(n_seeds, n_envs, max_tasks) -1-padded task ids -> {T1..T5, bits, nats, distinct}: (S,)."""
-    a = np.asarray(orders)
-    if a.ndim != 3:
-        raise ValueError(f"orders must have shape (n_seeds, n_envs, max_tasks), got {a.shape}")
-    per = [stats.kitchen_metrics(a[s]) for s in range(a.shape[0])]
-    out = {f"T{n}": np.array([m[f"P{n}"] for m in per]) for n in range(1, 6)}
-    out[ENT_COL] = np.array([m["entropy_bits"] for m in per])
-    out[NATS_COL] = np.array([m["entropy_nats"] for m in per])
-    out[DISTINCT_COL] = np.array([m["n_sequences"] for m in per])
-    return out
+    """(n_seeds, n_envs, max_tasks) -1-padded task ids -> the tables' columns per seed
+    (T1..T5, bits, nats, distinct), each (S,): `envs.kitchen_tasks.seed_metrics`."""
+    m = kitchen_tasks.seed_metrics(orders)
+    return {**{c: m[c] for c in T_COLS}, ENT_COL: m["entropy_bits"],
+            NATS_COL: m["entropy_nats"], DISTINCT_COL: m["n_sequences"]}
 
 
 def curve_metrics(orders: np.ndarray) -> dict[str, np.ndarray]:
@@ -579,13 +578,6 @@ def curve_metrics(orders: np.ndarray) -> dict[str, np.ndarray]:
     entropy_bits}: (n_seeds,) each (`CURVE_METRICS`)."""
     m = seed_metrics(orders)
     return {**{c: m[c] for c in T_COLS}, "entropy_bits": m[ENT_COL]}
-
-
-def order_counts(orders: np.ndarray) -> list[tuple[str, int]]:
-    """(..., max_tasks) padded ids -> all (order string, count), pooled, most frequent first."""
-    a = np.asarray(orders)
-    seqs = stats.task_sequences(a.reshape(-1, a.shape[-1]))
-    return stats.top_sequences(seqs, k=len(set(seqs)))
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -1029,13 +1021,11 @@ def plot_results(run_dir: Path, results: Mapping[str, Mapping[str, np.ndarray]],
 
 
 def _preset(args: argparse.Namespace) -> KitchenPreset:
+    """The `--preset` with `--n-demos` (`--steps` goes to `train_config`; the parser checks
+    both)."""
     preset = PRESETS[args.preset]()
     if getattr(args, "n_demos", None) is not None:
-        if args.n_demos < 1:
-            raise SystemExit(f"--n-demos must be >= 1, got {args.n_demos}")
         preset = dataclasses.replace(preset, n_demos=args.n_demos)
-    if getattr(args, "steps", None) is not None and args.steps < 1:
-        raise SystemExit(f"--steps must be >= 1, got {args.steps}")
     return preset
 
 
@@ -1052,10 +1042,8 @@ def _methods(args: argparse.Namespace) -> list[str]:
 
 
 def _n_envs(args: argparse.Namespace, preset: KitchenPreset) -> int:
-    n_envs = preset.n_eval_envs if args.n_envs is None else args.n_envs
-    if n_envs < 1:
-        raise SystemExit(f"--n-envs must be >= 1, got {n_envs}")
-    return n_envs
+    """--n-envs (the parser checks it), else the preset's."""
+    return preset.n_eval_envs if args.n_envs is None else args.n_envs
 
 
 def run(args: argparse.Namespace) -> Path:
@@ -1067,12 +1055,9 @@ def run(args: argparse.Namespace) -> Path:
     methods = _methods(args)
     seeds = list(range(cli.check_seeds(args.seeds)))
     n_envs = _n_envs(args, preset)
-    try:
-        bundle_dir = protocol.check_bundle_dir(args.bundle, preset.name)
-        run_dir = protocol.open_run_dir("kitchen", preset.name, out=args.out,
-                                        resume=args.resume, restart=args.restart)
-    except protocol.ProtocolError as e:
-        raise SystemExit(f"error: {e}") from None
+    bundle_dir = protocol.check_bundle_dir(args.bundle, preset.name)
+    run_dir = protocol.open_run_dir("kitchen", preset.name, out=args.out, resume=args.resume,
+                                    restart=args.restart)
     print(f"run directory: {run_dir}", flush=True)
     if preset.budget is not None:  # a table preset, run in chunks: compile each program once
         print(f"compilation cache: {protocol.enable_compilation_cache(rundir.RUNS / 'jaxcache')}",
@@ -1093,12 +1078,8 @@ def run(args: argparse.Namespace) -> Path:
         spec = build_spec(table, preset, seeds=seeds, dataset=dataset, n_envs=n_envs,
                           eval_seed=args.eval_seed, steps=args.steps, demos=demos, env=env)
         left = None if args.max_seconds is None else args.max_seconds - (time.time() - t0)
-        try:
-            result = protocol.run_table(spec, run_dir, max_seconds=left,
-                                        bundle_dir=bundle_dir,
-                                        command=table_command(args, table.methods))
-        except protocol.ProtocolError as e:
-            raise SystemExit(f"error: {e}") from None
+        result = protocol.run_table(spec, run_dir, max_seconds=left, bundle_dir=bundle_dir,
+                                    command=table_command(args, table.methods))
         if not result.finished:
             break
     rundir.finish(run_dir, t0=t0)
@@ -1132,49 +1113,53 @@ def eval_command(argv: Sequence[str]) -> Path:
         "wpjax.train.load) with other evaluation settings, without training; the tables and "
         "bundles go to <run>/evals/<tag>/ (or --out), never over the run's own files.")
     args = p.parse_args(list(argv))
-    path = args.run / protocol.RUN_FILE
-    if not path.is_file():
-        raise SystemExit(f"--run {args.run}: not a table run directory (no {protocol.RUN_FILE})")
-    doc = rundir.load_json(path)
-    args.preset = doc["preset"]
-    preset = PRESETS[args.preset]()
-    n_envs = _n_envs(args, preset)
-    try:
+
+    def go() -> Path:
+        path = args.run / protocol.RUN_FILE
+        if not path.is_file():
+            raise cli.UsageError(f"--run {args.run}: not a table run directory (no "
+                                 f"{protocol.RUN_FILE}); pass the --out of a kitchen run")
+        doc = rundir.load_json(path)
+        args.preset = doc["preset"]
+        preset = PRESETS[args.preset]()
+        n_envs = _n_envs(args, preset)
         trained = protocol.method_dirs(args.run)
-    except protocol.ProtocolError as e:
-        raise SystemExit(f"error: {e}") from None
-    if args.methods:
-        missing = [m for m in args.methods if m not in trained]
-        if missing:
-            raise SystemExit(f"--methods: {missing} not trained in {args.run} (it has "
-                             f"{trained})")
-        trained = [m for m in trained if m in args.methods]
-    if not trained:
-        raise SystemExit(f"--run {args.run}: no trained method in it")
-    demos = None
-    results = args.run / "results.json"
-    if results.is_file():
-        demos = rundir.load_json(results).get("demos")
-    out = None
-    for table in tables_for(trained):
-        spec = build_spec(table, preset, seeds=doc["seeds"], dataset=None, n_envs=n_envs,
-                          eval_seed=args.eval_seed, steps=doc["steps"], demos=demos)
-        res = protocol.evaluate_run(spec, args.run, out_dir=args.out, bundle_dir=args.bundle,
-                                    methods=table.methods)
-        out = res.out_dir
-    return out
+        if args.methods:
+            missing = [m for m in args.methods if m not in trained]
+            if missing:
+                raise cli.UsageError(f"--methods: {missing} not trained in {args.run} (it has "
+                                     f"{trained})")
+            trained = [m for m in trained if m in args.methods]
+        if not trained:
+            raise cli.UsageError(f"--run {args.run}: no trained method in it")
+        demos = None
+        results = args.run / "results.json"
+        if results.is_file():
+            demos = rundir.load_json(results).get("demos")
+        out = None
+        for table in tables_for(trained):
+            spec = build_spec(table, preset, seeds=doc["seeds"], dataset=None, n_envs=n_envs,
+                              eval_seed=args.eval_seed, steps=doc["steps"], demos=demos)
+            try:
+                res = protocol.evaluate_run(spec, args.run, out_dir=args.out,
+                                            bundle_dir=args.bundle, methods=table.methods)
+            except UserError as e:
+                raise cli.UsageError(str(e)) from None
+            out = res.out_dir
+        return out
+
+    return cli.user_errors_exit(p.prog, go)
 
 
 def _eval_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--n-envs", type=int, default=None, dest="n_envs",
+    p.add_argument("--n-envs", type=cli.positive_int, default=None, dest="n_envs",
                    help="rollouts per seed (default: the run's preset's)")
-    p.add_argument("--eval-seed", type=int, default=0, dest="eval_seed",
+    p.add_argument("--eval-seed", type=cli.nonneg_int, default=0, dest="eval_seed",
                    help="seed of the evaluation's shared starts and policy sampling (also the "
                         f"decisions' bootstrap key); {CURVE_SEED} with the curves' --n-envs "
                         "repeats their points")
-    p.add_argument("--methods", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
-                   default=None, help="comma-separated methods to evaluate (default: all "
-                                      "trained in --run)")
+    p.add_argument("--methods", type=cli.csv_list(list(METHOD_NAMES)), default=None,
+                   help="comma-separated methods to evaluate (default: all trained in --run)")
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -1182,10 +1167,12 @@ def _eval_flags(p: argparse.ArgumentParser) -> None:
 
 def parser() -> argparse.ArgumentParser:
     """CLI flags (shared ones from experiments.cli)."""
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m experiments.kitchen", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS))],
+        parents=[cli.parent_parser(default_preset="quick", presets=list(PRESETS),
+                                   methods=list(METHOD_NAMES),
+                                   default_methods=MAIN_METHODS)],
         epilog="presets: quick = 2-core CPU in minutes (tiny trunks, 100 demos, 300 steps, 64 "
                "envs); gpu = the tables on one GPU, <= 25 min each on an H100 (the paper's "
                f"architectures and optimiser, {GPU_STEPS} steps for every method, 1,000 "
@@ -1197,7 +1184,7 @@ def parser() -> argparse.ArgumentParser:
                + f"; default {','.join(MAIN_METHODS)}, --ablation adds "
                + ",".join(ABLATION_METHODS) + ". eval: `python -m experiments.kitchen eval "
                "--run DIR [--n-envs N --eval-seed S --methods ...]` evaluates the checkpoints "
-               "of a run again without training (eval --help).",
+               "of a run again without training (eval --help). " + cli.EPILOG,
     )
     cli.add_demo_flags(
         p, demos="scripted", default_data=f"runs/kitchen/demos/expert-{EXPERT_TAG}-<n>-seed<k>.npz",
@@ -1216,19 +1203,29 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of `python -m experiments.kitchen` (`eval ...`: `eval_command`)."""
+    """Entry point of `python -m experiments.kitchen`: a user error (bad flag or file, a run
+    directory that cannot go on as asked) is one line and exit status 2. `python -m
+    experiments.kitchen eval ...` is `eval_command`."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["eval"]:
         eval_command(argv[1:])
         return
-    args = parser().parse_args(argv)
-    if args.command == "collect":
-        preset = _preset(args)
-        cli.collect_command(
-            args.data, f"kitchen_expert_{preset.n_demos}.npz", lambda path: load_or_collect(
-                path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
-        return
-    run(args)
+    p = parser()
+    args = p.parse_args(argv)
+
+    def go() -> None:
+        if args.command == "collect":
+            preset = _preset(args)
+            cli.collect_command(
+                args.data, f"kitchen_expert_{preset.n_demos}.npz", lambda path: load_or_collect(
+                    path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
+            return
+        try:
+            run(args)
+        except UserError as e:  # a protocol or run-directory refusal: one line, the fix in it
+            raise cli.UsageError(str(e)) from None
+
+    cli.user_errors_exit(p.prog, go)
 
 
 if __name__ == "__main__":

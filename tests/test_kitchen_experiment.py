@@ -90,6 +90,34 @@ def test_tables_math_and_reference_rows(tmp_path):
                              preset="t")) == {"table1", "table2"}
 
 
+@pytest.mark.parametrize("argv,words", [
+    (["--methods", "bet,nope"], "argument --methods: unknown 'nope'; choose from bet, vqbet"),
+    (["--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
+    (["--steps", "0"], "argument --steps: must be >= 1, got 0"),
+    (["--n-demos", "0"], "argument --n-demos: must be >= 1, got 0"),
+    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number >= 0"),
+    (["--data-seed", "-3"], "argument --data-seed: must be >= 0, got -3"),
+])
+def test_bad_flags_are_one_line_errors(argv, words, user_error, tmp_path):
+    err = user_error(X.main, ["--preset", "tiny", "--out", str(tmp_path / "run"), *argv])
+    assert err.startswith("python -m experiments.kitchen: error: ") and words in err
+
+
+def test_a_bad_demo_file_is_a_one_line_error_naming_it(user_error, tmp_path):
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(np.random.default_rng(0).bytes(64))
+    err = user_error(X.main, ["--preset", "tiny", "--out", str(tmp_path / "run"), "--data",
+                              str(garbage)])
+    assert f"--data {garbage}: cannot read dataset file" in err and "collect" in err
+
+
+def test_bundles_of_quick_runs_never_go_into_results(user_error, tmp_path):
+    err = user_error(X.main, ["--preset", "tiny", "--out", str(tmp_path / "run"), "--bundle",
+                              str(rundir.REPO / "results")])
+    assert "only the table presets (gpu, cpu) write into the repository's results/" in err
+    assert not (tmp_path / "run").exists()  # refused before anything was made
+
+
 def dataclass_equal_except(a, b, *fields):
     da, db = dataclasses.asdict(a), dataclasses.asdict(b)
     for f in fields:
@@ -132,8 +160,6 @@ def test_presets_and_ablation_configs():
         X.ablation_config(wav, "bet")
     with pytest.raises(TypeError, match="WaveletConfig"):
         X.ablation_config(p.policy_config("bet"), "wavelet_haar")
-    with pytest.raises(SystemExit, match="unknown"):
-        X.main(["--methods", "bet,nope", "--preset", "tiny"])
     with pytest.raises(ValueError, match="curve_envs"):
         dataclasses.replace(q, curve_points=3)
 
@@ -356,7 +382,8 @@ def test_tiny_run_end_to_end(tiny_run):
     assert not (rundir.REPO / "results" / "kitchen-t1t2-tiny").exists()
 
 
-def test_tiny_run_resume_reuses_and_refuses_stale_work(tiny_run, tmp_path, capsys):
+def test_tiny_run_resume_reuses_and_refuses_stale_work(tiny_run, tmp_path, capsys,
+                                                        user_error):
     src, data, argv = tiny_run
     out = tmp_path / "copy"
     shutil.copytree(src, out)
@@ -365,11 +392,10 @@ def test_tiny_run_resume_reuses_and_refuses_stale_work(tiny_run, tmp_path, capsy
     X.main(argv + ["--resume"])  # finished methods: neither trained nor evaluated again
     text = capsys.readouterr().out
     assert text.count("evaluated before, reusing") == len(X.MAIN_METHODS)
-    with pytest.raises(SystemExit, match="holds a run: --resume continues it"):
-        X.main(argv)
+    assert "holds a run: --resume continues it" in user_error(X.main, argv)
     # another dataset: the training does not match its checkpoint -> refused, one line
-    with pytest.raises(SystemExit, match="training run of other settings.*dataset"):
-        X.main([*argv, "--resume", "--methods", "bet", "--n-demos", "5"])
+    err = user_error(X.main, [*argv, "--resume", "--methods", "bet", "--n-demos", "5"])
+    assert "training run of other settings" in err and "dataset" in err
     capsys.readouterr()
     # another eval seed: the training is reused (its curve untouched), the evaluation made again
     curve = (out / "bet" / "curves.jsonl").read_bytes()
@@ -381,7 +407,7 @@ def test_tiny_run_resume_reuses_and_refuses_stale_work(tiny_run, tmp_path, capsy
     assert doc["fingerprint"]["parts"]["settings"]["eval_seed"] == 1
 
 
-def test_eval_command_equals_the_last_curve_point(tiny_run):
+def test_eval_command_equals_the_last_curve_point(tiny_run, user_error):
     """`eval --run` on the finished run with the curves' settings (CURVE_SEED, curve_envs):
     from the checkpoints alone, the numbers of the run's last curve point."""
     out, _, _ = tiny_run
@@ -397,8 +423,8 @@ def test_eval_command_equals_the_last_curve_point(tiny_run):
         for k in X.CURVE_METRICS:
             np.testing.assert_allclose(point[k], last[k], err_msg=f"{m} {k}")
     assert json.loads((out / "status.json").read_text())["finished"]  # the run's own files
-    with pytest.raises(SystemExit, match="not trained"):
-        X.main(["eval", "--run", str(out), "--methods", "wavelet_haar"])
+    assert "not trained" in user_error(X.main, ["eval", "--run", str(out), "--methods",
+                                                 "wavelet_haar"])
 
 
 def test_chunked_equals_unchained(tiny_run, tmp_path, monkeypatch):

@@ -8,6 +8,7 @@ the learning curve is the mean action. Everything compiles in seconds on the CPU
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -32,33 +33,44 @@ def _dataset(seed: int = 0) -> wdata.EpisodeDataset:
         rng.uniform(0, 512, (n, 2)).astype(np.float32), np.array([24, 48], np.int64))
 
 
+@functools.cache
 def _policy(width: int):
     trunk = TDiffConfig.quick(horizon=8, n_obs_steps=2, n_layer=1, n_head=1, n_emb=width)
     cfg = dataclasses.replace(diffusion.quick(), trunk=trunk, horizon=8, n_obs_steps=2,
-                              n_action_steps=4, num_inference_steps=2, sampler="ddim")
+                              n_action_steps=4).with_sampling(sampler="ddim", denoising_steps=2)
     return diffusion.make_policy(cfg)
 
 
 OBS = np.random.default_rng(1).uniform(0, 512, (N_ROLLOUTS, 2, 20)).astype(np.float32)
 
 
+@functools.cache
+def _sampler(policy):
+    """jit of (params (n_seeds, ...), key) -> (n_seeds, N_ROLLOUTS, 2) first actions."""
+    def sample(params, key):
+        keys = jax.random.split(key, N_ROLLOUTS)
+
+        def one(p):
+            return jax.vmap(lambda o, k: policy.act(p, o, key=k)[0])(OBS, keys)
+
+        return jax.vmap(one)(params)
+
+    return jax.jit(sample)
+
+
 def _actions(policy, params, seed: int) -> np.ndarray:
     """(n_seeds, N_ROLLOUTS, 2): the first action of each rollout's observation."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), N_ROLLOUTS)
-
-    def one(p):
-        return jax.vmap(lambda o, k: policy.act(p, o, key=k)[0])(OBS, keys)
-
-    return np.asarray(jax.vmap(one)(params), np.float64)
+    return np.asarray(_sampler(policy)(params, jax.random.PRNGKey(seed)), np.float64)
 
 
 def make_spec(dataset, *, eval_seed: int = 0, calls: dict | None = None, steps: int = 4,
-              budget=None) -> protocol.TableSpec:
+              budget=None, only: str | None = None) -> protocol.TableSpec:
     calls = {} if calls is None else calls
     train = dataclasses.replace(TrainConfig.quick(), steps=steps, batch_size=4, log_every=1,
                                 ckpt_every=2, ema=True)
     methods = (protocol.MethodRun("dp_t", "DP-T (toy)", _policy(8), train),
                protocol.MethodRun("dp_wavelet", "DP-W (toy)", _policy(12), train))
+    methods = tuple(m for m in methods if only in (None, m.key))
 
     def run(m, params):
         calls[m.key] = calls.get(m.key, 0) + 1
@@ -123,24 +135,28 @@ def test_a_finished_table_has_its_evaluations_curves_and_bundle(finished):
 
 
 def test_chunked_run_equals_the_unchained_one(finished, tmp_path):
+    """A chunk stopped inside training (as --max-seconds stops one), then resumed, gives the
+    evaluation, the curve and the table of the run that went through in one chunk."""
     run_dir, _, _ = finished
-    spec = make_spec(_dataset())
+    spec = make_spec(_dataset(), only="dp_t")
     d = protocol.open_run_dir("toy", "tiny", out=tmp_path / "chunked", resume=False,
                               restart=False)
     first = protocol.run_table(spec, d, progress=False, stop_at=2)
     assert not first.finished and "dp_t at step 2 of 4" in first.stopped
     assert json.loads((d / protocol.STATUS_FILE).read_text())["finished"] is False
+    assert not (d / "dp_t" / "eval.json").exists()
     d = protocol.open_run_dir("toy", "tiny", out=tmp_path / "chunked", resume=True,
                               restart=False)
     second = protocol.run_table(spec, d, progress=False)
     assert second.finished
-    for m in ("dp_t", "dp_wavelet"):
-        a, b = (np.load(r / m / "eval.npz") for r in (run_dir, d))
+    with np.load(run_dir / "dp_t" / "eval.npz") as a, np.load(d / "dp_t" / "eval.npz") as b:
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k])
-    (pa, ta), (pb, tb) = _tables(run_dir), _tables(d)
-    assert pa["outcomes"] == pb["outcomes"] and pa["curves"] == pb["curves"]
-    assert ta == tb  # decisions (bootstrap from the same key) and the table alike
+    (pa, _), (pb, tb) = _tables(run_dir), _tables(d)
+    assert pa["outcomes"]["dp_t"] == pb["outcomes"]["dp_t"]
+    assert pa["curves"]["score"]["dp_t"] == pb["curves"]["score"]["dp_t"]
+    assert pb["curves"]["score"]["dp_t"]["steps"] == [2, 4]  # the point before the stop too
+    assert "| DP-T (toy) | 2 |" in tb
     assert len((d / protocol.CHUNKS_FILE).read_text().splitlines()) == 2
 
 
@@ -269,3 +285,28 @@ def test_curve_series_lays_rows_out_per_metric():
     s = protocol.curve_series(rows)
     np.testing.assert_array_equal(s["score"]["a"]["steps"], [2, 4])
     np.testing.assert_array_equal(s["score"]["a"]["values"], [[0.1, 0.3], [0.2, 0.4]])
+
+
+def test_precompiled_programs_are_found_by_their_first_call_and_errors_come_back(caplog):
+    import logging
+
+    f = jax.jit(lambda x: (x * 2.0).sum())
+    like = jax.ShapeDtypeStruct((3,), np.float32)
+    done = protocol.Precompiled.start(lambda: protocol.lower_and_compile(f, like))
+    done.wait()
+
+    def compiles(x):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+            f(x)
+        return [r for r in caplog.records if "Compiling" in r.getMessage()]
+
+    assert compiles(np.ones(3, np.float32)) == []  # compiled in the background already
+    assert compiles(np.ones(4, np.float32))  # another shape compiles at its call
+    assert protocol.lower_and_compile(lambda x: x, like) is False  # nothing to lower
+
+    def broken():
+        raise RuntimeError("no such program")
+
+    with pytest.raises(RuntimeError, match="no such program"):
+        protocol.Precompiled.start(broken).wait()

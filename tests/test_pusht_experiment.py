@@ -9,6 +9,7 @@ import pytest
 
 from experiments import pusht as exp
 from wpjax import data as wdata
+from wpjax.sampling import SamplingOptions
 
 
 def _demo_file(path):
@@ -72,7 +73,7 @@ def test_tiny_run_writes_tables_plots_bundle_and_parses(tiny_run):
     settings = doc["fingerprint"]["parts"]["settings"]
     assert (settings["eval_seed"], settings["n_envs"], settings["n_protocol"]) == (0, 4, 2)
     assert settings["sampling"]["sampler"] == "ddim"
-    assert settings["sampling"]["num_inference_steps"] == 2
+    assert settings["sampling"]["denoising_steps"] == 2
 
 
 def test_resume_with_only_the_evaluation_files_trains_and_evaluates_nothing(tiny_run, tmp_path):
@@ -112,22 +113,36 @@ def test_other_data_is_refused_and_a_finished_run_is_not_replaced_silently(tiny_
                   "--out", str(out)])
 
 
-def test_curve_points_equal_a_separate_evaluation_of_the_checkpoints(tiny_run):
+def test_curve_points_and_evaluation_equal_separate_ones_of_the_checkpoints(tiny_run):
+    """The curve rows are what the curve program gives on the checkpoints of their steps;
+    compiled ahead of time in a background thread (the gpu preset's way), the curve and
+    evaluation programs give the run's numbers."""
     import jax
 
     from wpjax.train import load
 
     data, out = tiny_run
-    spec = exp.build_spec(exp.tiny(), methods=["dp_t"], seeds=[0, 1], dataset=None, n_envs=4,
+    early = dataclasses.replace(exp.tiny(), precompile=True)
+    spec = exp.build_spec(early, methods=["dp_t"], seeds=[0, 1], dataset=None, n_envs=4,
                           eval_seed=0)
     rows = {r["step"]: r for r in map(json.loads,
                                       (out / "dp_t" / "curves.jsonl").read_text().splitlines())}
+    point_of = None
     for step in (2, 4):  # the checkpoints kept at the curve steps
         loaded = load(out / "dp_t", step=step)
-        like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), loaded.params)
-        point = spec.curve(spec.methods[0], like)(step, loaded.params)
+        if point_of is None:  # one curve program, as the run built
+            like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                loaded.params)
+            point_of = spec.curve(spec.methods[0], like)
+        point = point_of(step, loaded.params)
         for k in ("score", "success"):
             np.testing.assert_allclose(point[k], rows[step][k], rtol=0, atol=1e-6)
+    evaluation = spec.evaluations[0]
+    evaluation.prepare(spec.methods[0], like)  # compiles in the background
+    got = evaluation.run(spec.methods[0], loaded.params)
+    with np.load(out / "dp_t" / "eval.npz") as saved:
+        for k in ("max_reward", "rollout_success", "score", "protocol_score"):
+            np.testing.assert_allclose(got[k], saved[k], rtol=0, atol=1e-6)
 
 
 def test_eval_command_evaluates_the_checkpoints_without_touching_the_run(tiny_run):
@@ -144,23 +159,29 @@ def test_eval_command_evaluates_the_checkpoints_without_touching_the_run(tiny_ru
     assert {p: p.read_bytes() for p in before} == before  # the run's own files as they were
 
 
-def test_eval_dtype_flag_reaches_the_evaluated_policy():
-    assert exp.parser().parse_args([]).eval_dtype is None
-    assert exp.parser().parse_args(["--eval-dtype", "bfloat16"]).eval_dtype == "bfloat16"
-    preset = dataclasses.replace(exp.tiny(), eval_dtype="bfloat16")
+def _preset(*argv):
+    return exp.preset_from_args(exp.parser().parse_args(["--preset", "tiny", *argv]))
+
+
+def test_sampling_flags_reach_the_evaluated_policy():
+    """--sampler, --dtype, --gelu, ... set the evaluation's SamplingOptions under their own
+    names; the preset's stay where a flag is left out."""
+    assert _preset().eval_sampling == exp.tiny().eval_sampling == SamplingOptions(
+        sampler="ddim", denoising_steps=2)
+    preset = _preset("--dtype", "bfloat16", "--sampler", "ddpm-3", "--attn-impl", "reduce")
+    assert preset.eval_sampling == SamplingOptions(sampler="ddpm", denoising_steps=3,
+                                                   dtype="bfloat16", attn_impl="reduce")
     policy = exp._eval_policy(preset.policy_config("dp_t"), preset)
-    assert policy.config.inference_dtype == "bfloat16"
-    assert policy.config.num_inference_steps == preset.eval_steps
+    assert policy.config.sampling == preset.eval_sampling
     assert exp._sampler_name(exp.tiny()) == "ddim-2"
+    assert exp._sampler_name(preset) == "ddpm-3 bfloat16 reduce-attention"
 
 
-def test_eval_gelu_flag_reaches_both_diffusion_trunks():
-    assert exp.parser().parse_args([]).eval_gelu is None
-    assert exp.parser().parse_args(["--eval-gelu", "tanh"]).eval_gelu == "tanh"
-    preset = dataclasses.replace(exp.tiny(), eval_gelu="tanh")
+def test_gelu_flag_reaches_both_diffusion_trunks():
+    preset = _preset("--gelu", "tanh")
     for name in ("dp_t", "dp_wavelet"):
         cfg = preset.policy_config(name)
-        assert exp._eval_policy(cfg, preset).config.inference_gelu == "tanh"
+        assert exp._eval_policy(cfg, preset).config.sampling.gelu == "tanh"
         assert exp._sampler_name(preset, cfg) == "ddim-2 tanh-gelu"
         assert exp._sampler_name(exp.tiny(), cfg) == "ddim-2"
 
@@ -192,7 +213,8 @@ def test_gpu_preset_trains_the_papers_methods_for_equal_steps_with_a_scaled_sche
     _, schedule = make_optimizer(g.train)
     assert float(schedule(g.train.warmup)) == pytest.approx(g.train.lr)
     assert float(schedule(g.train.steps)) == pytest.approx(0.0, abs=1e-9)  # cosine ends there
-    assert (g.eval_sampler, g.eval_steps, g.n_eval_envs, g.n_protocol) == ("ddpm", 100, 1000, 50)
+    assert g.eval_sampling == SamplingOptions(sampler="ddpm", denoising_steps=100)
+    assert (g.n_eval_envs, g.n_protocol, g.curve_sampler) == (1000, 50, ("ddim", 10))
     assert g.original_env and g.precompile and g.n_demos == 200
     short = exp.gpu(2000)  # one number changes the length, the schedule follows
     assert short.train.steps == 2000 and short.train.warmup == 200
@@ -228,3 +250,41 @@ def test_bundle_of_quick_runs_never_goes_into_the_repository_results():
     with pytest.raises(protocol.ProtocolError, match="only the table presets"):
         protocol.check_bundle_dir(args.bundle, args.preset)
     assert protocol.check_bundle_dir(None, "gpu") == protocol.REPO_RESULTS
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
+    (["--n-envs", "-1"], "argument --n-envs: must be >= 1, got -1"),
+    (["--steps", "0"], "argument --steps: must be >= 1, got 0"),
+    (["--n-demos", "0"], "argument --n-demos: must be >= 1, got 0"),
+    (["--max-seconds", "-1"], "argument --max-seconds: must be a finite number >= 0"),
+    (["--seeds", "0"], "argument --seeds: must be >= 1"),
+    (["--eval-seed", "x"], "argument --eval-seed: must be an integer >= 0, got 'x'"),
+    (["--methods", "dp_t,nope"], "argument --methods: unknown 'nope'; choose from dp_t"),
+    (["--sampler", "euler-10"], "argument --sampler: a sampler looks like ddim-10"),
+    (["--dtype", "float16"], "argument --dtype: invalid choice"),
+    (["--eval-dtype", "bfloat16"], "--eval-dtype is retired: now --dtype (CHANGELOG.md)"),
+    (["--sampler", "ddpm-100", "--ddim-eta", "0.5"],
+     "--sampler ddpm-100 --ddim-eta 0.5: ddim_eta=0.5 applies to sampler='ddim' only"),
+    (["--condition-cache"], "--condition-cache: sampling.condition_cache=True needs a DP-T"),
+    (["--sampler", "ddim-101"], "sampling.denoising_steps must be in [1, num_train_timesteps"),
+])
+def test_bad_flags_are_one_line_errors_before_any_work(argv, words, user_error, tmp_path):
+    err = user_error(exp.main, ["--preset", "tiny", "--out", str(tmp_path / "run"), *argv])
+    assert err.startswith("python -m experiments.pusht: error: ") and words in err
+    assert not (tmp_path / "run").exists()  # refused before the run directory
+
+
+def test_bad_demo_files_are_one_line_errors_naming_the_file(user_error, tmp_path):
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip file at all")
+    run = ["--preset", "tiny", "--out", str(tmp_path / "run")]
+    err = user_error(exp.main, [*run, "--data", str(garbage)])
+    assert f"--data {garbage}:" in err and "collect" in err
+    err = user_error(exp.main, [*run, "--zarr", str(tmp_path / "missing.zarr")])
+    assert f"--zarr {tmp_path / 'missing.zarr'}:" in err
+    few = _demo_file(tmp_path / "two.npz")  # 2 episodes, the tiny preset asks for 2: fine
+    err = user_error(exp.main, [*run, "--n-demos", "5", "--data", str(few)])
+    assert "holds 2 demos, fewer than the 5 asked for" in err
+    err = user_error(exp.main, ["collect", "--preset", "tiny", "--data", str(few)])
+    assert f"--data {few} exists; choose another --data" in err
