@@ -370,7 +370,8 @@ def gpu(steps: int = GPU_STEPS) -> KitchenPreset:
       ones', docs/kitchen.md), estimated at 0.7 x: 11 ms.
     - VQ-BeT 4.5 ms: nothing of VQ-BeT was measured; its GPT is BeT's with two 1024-wide MLP
       heads, estimated at 1.5 x BeT's step. Its tokenizer stage (20k steps of a 128-128-512
-      MLP at batch 512, per seed, inside `init`) is counted in its 60 s compile.
+      MLP at batch 512, per seed, inside `init`; again in every chunk that resumes VQ-BeT,
+      as `fit` initialises before it restores) is counted in its 60 s compile.
     - Compiles of the train program: MinGPT 18 s, WaveletNet 57 s for one seed on an H200
       (BENCHMARKS.md): 20 s and 70 s (55 s without P/U stacks). The evaluation: BeT's 1000
       rollouts x 3 seeds took 19 s with their compile: 20 s, WaveletNet 35-40 s. A curve
@@ -420,7 +421,7 @@ CPU_BUDGET = protocol.Budget(
     chunk_overhead_seconds=30,
     methods={
         "bet": _costs(24.0, 20, 25, 15, 90),
-        "vqbet": _costs(40.0, 30, 25, 15, 90),
+        "vqbet": _costs(40.0, 45, 25, 15, 90),
         "wavelet_bet": _costs(172.0, 125, 35, 25, 150),
         "wavelet_noncausal": _costs(110.0, 125, 35, 25, 150),
         "wavelet_haar": _costs(35.0, 60, 25, 15, 120),
@@ -437,7 +438,7 @@ def cpu(steps: int = CPU_STEPS) -> KitchenPreset:
     preset's trunks (MinGPT 2 layers / 2 heads / 16 embd, WaveletNet 2 levels / 16 embd,
     VQ-BeT 2 x 8 codes; window 10, 16 bins, offset scale 100), which learn at this scale (at
     3,000 steps on 100 demos they complete a first task in 18-29% of the rollouts, against
-    5-6% at 300 steps, docs/kitchen.md), the 566 demos, AdamW 1e-3 (constant), wd 0.01, clip
+    3-6% at 300 steps, docs/kitchen.md), the 566 demos, AdamW 1e-3 (constant), wd 0.01, clip
     1, batch 64, `CPU_STEPS` = 10,000 steps, 500 rollouts per seed, 4 curve points (every 2500
     steps) on 64 envs per seed; one process (no chunks).
 
@@ -449,13 +450,14 @@ def cpu(steps: int = CPU_STEPS) -> KitchenPreset:
     evaluation 90-150 s; 120 s once for the 566 demos (collected in 27 s at load 3.6) and the
     imports, 30 s for the process.
 
-    Tables 1/2: 120 + BeT (20 + 10k x 24 ms + curves 70 + eval 90 = 420) + VQ-BeT (30 + 400 +
-    70 + 90 = 590) + Wavelet-BeT (125 + 1720 + 110 + 150 = 2105) + 30 = 3265 s = 54.4 min.
+    Tables 1/2: 120 + BeT (20 + 10k x 24 ms + curves 70 + eval 90 = 420) + VQ-BeT (45, its
+    1000-step tokenizer per seed included, + 400 + 70 + 90 = 605) + Wavelet-BeT (125 + 1720 +
+    110 + 150 = 2105) + 30 = 3280 s = 54.7 min.
     Tables 5/6 (Wavelet-BeT reused): 120 + non-causal (125 + 1100 + 110 + 150 = 1485) + Haar
     (60 + 350 + 70 + 120 = 600) + DB2 600 + 30 = 2835 s = 47.3 min. Curves: 8% and 9%. The 90
-    minutes leave room for a machine 1.6x slower than the one measured (on one more loaded
-    by other jobs the same steps took up to 3x longer); the run prints its projection from the
-    measured step time and warns beyond 90 minutes.
+    minutes leave room for a machine 1.6x slower than the one measured (more load from other
+    jobs slows it further); the run prints its projection from the measured step time and
+    warns beyond 90 minutes.
     """
     common_bet = dict(n_bins=16, window=10, offset_scale=100.0)
     train = dataclasses.replace(

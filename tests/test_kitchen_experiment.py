@@ -201,8 +201,8 @@ def test_table_presets_share_steps_and_fit_their_budget(name):
         assert (round(totals["t1t2"], 1), round(totals["t5t6"], 1)) == (928.5, 1340.0)
         assert "928.5 s" in X.gpu.__doc__ and "1340 s" in X.gpu.__doc__
     else:
-        assert (round(totals["t1t2"]), round(totals["t5t6"])) == (3265, 2835)
-        assert "3265 s" in X.cpu.__doc__ and "2835 s" in X.cpu.__doc__
+        assert (round(totals["t1t2"]), round(totals["t5t6"])) == (3280, 2835)
+        assert "3280 s" in X.cpu.__doc__ and "2835 s" in X.cpu.__doc__
         assert spec.table_id == "kitchen-t1t2-cpu"
         assert spec.budget_label.startswith("cpu preset: reduced budget: 10000 steps")
 
