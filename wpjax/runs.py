@@ -1,4 +1,5 @@
-"""A `wpjax.train.fit` run directory: its files, its config.json, and the checks on reuse.
+"""A run directory of `wpjax.train.drive` (`fit`, a sweep's programs): its files, its
+config.json, and the checks on reuse.
 
 ```
 run_dir/
@@ -48,7 +49,9 @@ FIT_OUTPUTS = (RUN_CONFIG, wlogs.METRICS_FILE, wlogs.CURVES_FILE, CKPT_DIR, wlog
 """What `fit` writes in a run directory (besides its lock): removed by `restart=True`."""
 _RUN_FORMAT = 2  # config.json with a fingerprint; 1 (no "format" key) had none
 PARTS = ("policy", "train", "dataset", "seeds")
-"""The keys of config.json that form the training fingerprint."""
+"""The keys of config.json that form the training fingerprint (every run directory has them;
+a driver job may add parts of its own, e.g. a sweep's grid, which are compared alike)."""
+_NOT_PARTS = ("format", "run_id", "digest", "created_by")
 
 
 def holds_run(run_dir: str) -> str | None:
@@ -85,8 +88,9 @@ def clear_outputs(run_dir: str) -> None:
 
 
 def saved_fingerprint(doc: dict) -> Fingerprint:
-    """The training fingerprint recorded in a config.json's contents."""
-    return Fingerprint.create({k: doc[k] for k in PARTS})
+    """The fingerprint recorded in a config.json's contents: every key but format, run_id,
+    digest and created_by (for a `fit` run, exactly `PARTS`)."""
+    return Fingerprint.create({k: v for k, v in doc.items() if k not in _NOT_PARTS})
 
 
 def read_config(run_dir: str) -> dict:

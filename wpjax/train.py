@@ -14,7 +14,10 @@ checkpoint give the same params (bitwise for chunking/resume, float tolerance ac
 of what determines the result, self-verifying checkpoints (`wpjax.checkpoint`) that commit the
 state with its metrics and curve rows as one unit, exact resume only on a matching
 fingerprint, evaluation curves during training, TensorBoard / wandb logs and a wall-clock
-budget. `load(run_dir)` gives the trained model back (policy rebuilt from its saved config).
+budget. The loop itself is `drive(job, run_dir)`, the one training driver: `fit` hands it a
+`Job` of its seeds, `experiments.sweep` one of its grid points (a `Program` of member-axis
+init / train functions and a `Fingerprint`). `load(run_dir)` gives the trained model of a
+`fit` run back (policy rebuilt from its saved config).
 """
 
 from __future__ import annotations
@@ -62,6 +65,10 @@ __all__ = [
     "ema_decay",
     "fit",
     "FitResult",
+    "drive",
+    "Job",
+    "Program",
+    "Driven",
     "load",
     "Loaded",
     "selection_key",
@@ -473,6 +480,283 @@ def _due(step: int, every: int | None, total: int) -> bool:
     return every is not None and (step % every == 0 or step >= total)
 
 
+@dataclasses.dataclass(frozen=True)
+class Program:
+    """The member-axis pieces that `drive` trains; every leaf of the states has a leading
+    member axis (n_members, ...): the seeds of `fit`, the points of a sweep.
+
+    - `init() -> states`: fresh states of every member.
+    - `train(states, n_steps) -> (states, metrics)`: `n_steps` optimiser steps of every member;
+      `metrics` maps names to arrays (n_members, n_steps), "loss" among them.
+    - `eval_params(states)`: what `evaluate_fn` is given (`fit`: the EMA params where kept).
+    - `select(states) -> (n_members,)`: the selection values at checkpoints (lower is better,
+      `Job.best_key`), or None: no selection (checkpoints are kept by age only).
+    - `abstract() -> states`: ShapeDtypeStructs (with shardings) like `init()`'s, the template
+      a checkpoint is restored into without computing `init()`; None: `init()` is the template.
+    """
+
+    init: Callable[[], Any]
+    train: Callable[[Any, int], tuple[Any, Mapping[str, Any]]]
+    eval_params: Callable[[Any], Any]
+    select: Callable[[Any], Any] | None = None
+    abstract: Callable[[], Any] | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """What `drive` runs: a fingerprinted `Program` and its schedule.
+
+    `name`: the progress bar's label. `fingerprint`: what determines the result, recorded in
+    config.json and every checkpoint (its parts must hold `wpjax.runs.PARTS`: policy, train,
+    dataset, seeds; other parts, such as a sweep's grid, are compared the same way).
+    `members`: labels of the member axis (`fit`: the seeds), for TensorBoard and wandb tags and
+    the checkpoint meta. `start()`: the Program, called only once the run directory has
+    accepted the fingerprint, so that a refused run builds nothing. `steps`, `log_every`,
+    `ckpt_every`, `keep_last`, `keep_best`: as the `TrainConfig` fields of those names.
+    `best_key`: the name of the selection value in the metric rows (None for a Program
+    without `select`).
+    """
+
+    name: str
+    fingerprint: Fingerprint
+    members: tuple[int, ...]
+    start: Callable[[], Program]
+    steps: int
+    log_every: int
+    ckpt_every: int
+    keep_last: int = 2
+    keep_best: int = 1
+    best_key: str | None = "val_loss"
+
+    def __post_init__(self) -> None:
+        if not self.members:
+            raise ValueError("Job.members must name at least one member")
+        for name in ("steps", "log_every", "ckpt_every"):
+            if operator.index(getattr(self, name)) < 1:
+                raise ValueError(f"Job.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Driven:
+    """Outcome of `drive`: the states (restored or trained), the Program that made them, whether
+    all `Job.steps` ran, the step reached, every metric row and curve row of the run (restored
+    ones included) and the wall time of this call's first chunk (None when no chunk ran)."""
+
+    states: Any
+    program: Program
+    finished: bool
+    step: int
+    run_dir: str | None
+    fingerprint: Fingerprint
+    best_key: str | None
+    metrics: tuple[dict, ...]
+    curves: tuple[dict, ...]
+    first_chunk_seconds: float | None
+
+
+def _check_drive_options(run_dir: Any, restart: bool, evaluate_every: int | None,
+                         evaluate_fn: EvaluateFn | None, wandb: Any) -> None:
+    if (evaluate_every is None) != (evaluate_fn is None):
+        raise ValueError("evaluate_every and evaluate_fn go together: pass both or neither")
+    if evaluate_every is not None and (operator.index(evaluate_every) < 1):
+        raise ValueError(f"evaluate_every must be >= 1, got {evaluate_every}")
+    if restart and run_dir is None:
+        raise ValueError("restart=True needs a run_dir")
+    if run_dir is None and wandb not in (None, False):
+        raise ValueError("wandb logging needs a run_dir (it is off for run_dir=None)")
+
+
+def _check_metrics(metrics: Mapping[str, Any], n_members: int, n_steps: int) -> None:
+    loss = metrics.get("loss") if isinstance(metrics, Mapping) else None
+    if loss is None or np.shape(loss) != (n_members, n_steps):
+        got = "no 'loss'" if loss is None else f"'loss' of shape {np.shape(loss)}"
+        raise ValueError(f"Program.train must return metrics with 'loss' of shape (n_members="
+                         f"{n_members}, n_steps={n_steps}), got {got}")
+
+
+def drive(
+    job: Job,
+    run_dir: str | os.PathLike | None = None,
+    *,
+    resume: bool = True,
+    restart: bool = False,
+    progress: bool = True,
+    max_seconds: float | None = None,
+    safety_seconds: float = 30.0,
+    stop_at: int | None = None,
+    evaluate_every: int | None = None,
+    evaluate_fn: EvaluateFn | None = None,
+    tensorboard: bool = True,
+    wandb: bool | Mapping[str, Any] | None = None,
+    started: float | None = None,
+) -> Driven:
+    """Train `job` in chunks from Python, in a locked, fingerprinted, checkpointed run directory.
+
+    The one training driver of wpjax: `fit` (seeds of one policy) and `experiments.sweep`
+    (points x seeds of a grid, with traced hyperparameters, sharded over a device mesh) both
+    train through it, so both get the same run directory (`wpjax.runs`), lock, fingerprinted
+    resume, verified checkpoints, logs, budget and progress bar. `fit`'s docstring describes
+    them; the arguments are `fit`'s, and `started` is the `time.monotonic()` that
+    `max_seconds` counts from (default: this call). It is a function of a `Job` rather than
+    `fit` growing sweep keywords because the two differ only in what trains (a `Program`)
+    and what identifies it (a `Fingerprint`): the rest needs no policy, config or dataset.
+
+    Per chunk: `min(log_every, ckpt_every boundary, evaluate_every boundary, end)` steps; one
+    metric row per chunk (means over members and steps, `loss_per_seed` per member); at every
+    `ckpt_every` step and the last a checkpoint with the selection value (`Program.select`).
+    """
+    t_start = time.monotonic() if started is None else float(started)
+    _check_drive_options(run_dir, restart, evaluate_every, evaluate_fn, wandb)
+    fp, best_key, members = job.fingerprint, job.best_key, [int(m) for m in job.members]
+    path = None if run_dir is None else os.path.abspath(os.fspath(run_dir))
+    if path is not None and os.path.exists(path) and not os.path.isdir(path):
+        raise RunDirError(f"run_dir {path} is a file, not a directory: pass a directory")
+    missing = [p for p in wruns.PARTS if p not in fp.parts]
+    if path is not None and missing:
+        raise ValueError(f"Job.fingerprint lacks the parts {missing} that a run directory "
+                         f"records (wpjax.runs.PARTS = {list(wruns.PARTS)})")
+    lock = None if path is None else RunLock(path).acquire()  # RunDirLocked at once
+    store = tb = wb = bar = None
+    try:
+        software = software_info() if path is not None else {}
+        if path is not None:  # refuse other settings before any (possibly long) init
+            doc = wruns.prepare(path, fp, resume=resume, restart=restart, software=software)
+        program = job.start()
+        if (program.select is None) != (best_key is None):
+            raise ValueError("Job.best_key names the selection value of Program.select: give "
+                             "both or neither")
+        states = None
+        step = 0
+        rows: list[dict] = []
+        curves: list[dict] = []
+        values: dict[int, float | None] = {}  # selection value of every kept checkpoint step
+        metrics_path = curves_path = None
+        first_chunk_seconds = None
+        if path is not None:
+            store = CheckpointStore(os.path.join(path, wruns.CKPT_DIR))
+            store.clean_partial()
+            if program.abstract is not None and store.steps():
+                like = program.abstract()
+            else:
+                like = states = program.init()
+
+            def same_run(meta: dict) -> None:
+                require_match(meta.get("fingerprint", {}), fp, run_dir=path)
+
+            restored = store.restore_newest(like, set_aside=True, check_meta=same_run)
+            if restored is not None:
+                meta = restored.meta
+                states, step = restored.state, restored.step
+                rows, curves = list(meta["metrics"]), list(meta["curves"])
+                kept = set(store.steps())
+                values = {int(s): v for s, v in meta["selection"].items() if int(s) in kept}
+            metrics_path = os.path.join(path, wlogs.METRICS_FILE)
+            curves_path = os.path.join(path, wlogs.CURVES_FILE)
+            wlogs.write_jsonl(metrics_path, rows)
+            if evaluate_fn is not None or curves:
+                wlogs.write_jsonl(curves_path, curves)
+            if tensorboard:
+                try:
+                    tb = wlogs.TensorBoardLog.rebuilt(os.path.join(path, wlogs.TB_DIR), members,
+                                                      rows, curves)
+                except ImportError:
+                    warnings.warn("tensorboardX is not installed: no TensorBoard events "
+                                  f"(every row is in {wlogs.METRICS_FILE})", stacklevel=2)
+            wandb_kw = wlogs.wandb_settings(wandb)
+            if wandb_kw is not None:
+                wb = wlogs.WandbLog(wandb_kw, run_dir=path, run_id=doc["run_id"],
+                                    config={k: doc[k] for k in fp.parts}, seeds=members)
+        if states is None:
+            states = program.init()
+
+        def checkpoint(at: int, value: float | None) -> None:
+            values[at] = value
+            meta = {"format": 1, "fingerprint": dict(fp.parts), "digest": fp.digest,
+                    "seeds": members, "finished": at >= job.steps,
+                    "selection_key": best_key,
+                    "selection": {str(s): v for s, v in sorted(values.items())},
+                    "metrics": rows, "curves": curves, "software": software}
+            store.save(at, states, meta)
+            for s in store.retain(job.keep_last, job.keep_best,
+                                  {s: (math.nan if v is None else v)
+                                   for s, v in values.items()}):
+                values.pop(s, None)
+            if tb is not None:
+                tb.flush()
+
+        def selection_value() -> tuple[float | None, list[float] | None]:
+            if program.select is None:
+                return None, None
+            per_seed = np.asarray(program.select(states), np.float64)
+            mean = float(per_seed.mean())
+            return (None if math.isnan(mean) else mean), per_seed.tolist()
+
+        end = job.steps if stop_at is None else min(int(stop_at), job.steps)
+        if progress and step < end:
+            bar = wlogs.TrainProgress(job.steps, step, job.name)
+        chunk_time = eval_time = 0.0
+        last_saved = step if store is not None and step in values else None
+        while step < end:
+            n = min(job.log_every, end - step, job.ckpt_every - step % job.ckpt_every)
+            if evaluate_every is not None:
+                n = min(n, evaluate_every - step % evaluate_every)
+            if max_seconds is not None:
+                evals = evaluate_fn is not None and _due(step + n, evaluate_every, job.steps)
+                need = chunk_time + (eval_time if evals else 0.0) + safety_seconds
+                if time.monotonic() - t_start + need > max_seconds:
+                    break
+            if bar is not None:
+                bar.chunk_start()
+            t0 = time.perf_counter()
+            states, m = program.train(states, n)
+            m = jax.device_get(m)
+            dt = time.perf_counter() - t0
+            _check_metrics(m, len(members), n)
+            chunk_time = max(chunk_time, dt)
+            if first_chunk_seconds is None:
+                first_chunk_seconds = dt
+            step += n
+            rec = _metric_row(step, m)
+            due_ckpt = step % job.ckpt_every == 0 or step >= job.steps
+            value = None
+            if due_ckpt and program.select is not None:
+                value, per_seed = selection_value()
+                rec[best_key] = math.nan if value is None else value
+                rec[f"{best_key}_per_seed"] = per_seed
+            crow = None
+            if evaluate_fn is not None and _due(step, evaluate_every, job.steps):
+                crow = _evaluate(evaluate_fn, step, program.eval_params(states), len(members))
+                eval_time = max(eval_time, crow["eval_seconds"])
+                curves.append(crow)
+            rows.append(rec)
+            if due_ckpt and store is not None:
+                checkpoint(step, value)
+                last_saved = step
+            if metrics_path is not None:
+                wlogs.append_jsonl(metrics_path, rec)
+                if crow is not None:
+                    wlogs.append_jsonl(curves_path, crow)
+            for sink in (tb, wb):
+                if sink is not None:
+                    sink.write(rec, "train")
+                    if crow is not None:
+                        sink.write(crow, "eval")
+            if bar is not None:
+                bar.chunk_done(n, dt, rec["loss"])
+        finished = step >= job.steps
+        if not finished and store is not None and last_saved != step:
+            checkpoint(step, selection_value()[0])
+    finally:
+        for closer in (bar, tb, wb):
+            if closer is not None:
+                closer.close()
+        if lock is not None:
+            lock.release()
+    return Driven(states=states, program=program, finished=finished, step=step, run_dir=path,
+                  fingerprint=fp, best_key=best_key, metrics=tuple(rows), curves=tuple(curves),
+                  first_chunk_seconds=first_chunk_seconds)
+
+
 def fit(
     policy: Policy,
     config: TrainConfig,
@@ -531,150 +815,31 @@ def fit(
     """
     t_start = time.monotonic()
     seeds = _check_seeds(seeds)
-    if (evaluate_every is None) != (evaluate_fn is None):
-        raise ValueError("evaluate_every and evaluate_fn go together: pass both or neither")
-    if evaluate_every is not None and (operator.index(evaluate_every) < 1):
-        raise ValueError(f"evaluate_every must be >= 1, got {evaluate_every}")
-    if restart and run_dir is None:
-        raise ValueError("restart=True needs a run_dir")
-    if run_dir is None and wandb not in (None, False):
-        raise ValueError("wandb logging needs a run_dir (it is off for run_dir=None)")
-    path = None if run_dir is None else os.path.abspath(os.fspath(run_dir))
-    if path is not None and os.path.exists(path) and not os.path.isdir(path):
-        raise RunDirError(f"run_dir {path} is a file, not a directory: pass a directory")
-    lock = None if path is None else RunLock(path).acquire()  # RunDirLocked at once
-    store = tb = wb = bar = None
-    try:
-        train_ds, val_ds = wdata.split_episodes(dataset, config.val_fraction,
-                                                seed=config.split_seed)
-        best_key = selection_key(val_ds)
-        fp = training_fingerprint(policy, config, dataset, seeds)
-        software = software_info() if path is not None else {}
-        if path is not None:  # refuse other settings before any (possibly long) init
-            doc = wruns.prepare(path, fp, resume=resume, restart=restart, software=software)
+    _check_drive_options(run_dir, restart, evaluate_every, evaluate_fn, wandb)
+    train_ds, val_ds = wdata.split_episodes(dataset, config.val_fraction,
+                                            seed=config.split_seed)
+    trainers: list[Trainer] = []
+
+    def start() -> Program:
         trainer = make_train(policy, config, train_ds, val_ds)
+        trainers.append(trainer)
         keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-        states = trainer.init_states(keys)
-        step = 0
-        rows: list[dict] = []
-        curves: list[dict] = []
-        values: dict[int, float | None] = {}  # selection value of every kept checkpoint step
-        metrics_path = curves_path = None
-        first_chunk_seconds = None
-        if path is not None:
-            store = CheckpointStore(os.path.join(path, wruns.CKPT_DIR))
-            store.clean_partial()
+        return Program(init=lambda: trainer.init_states(keys), train=trainer.train_chunks,
+                       eval_params=trainer.eval_params, select=trainer.val_losses)
 
-            def same_run(meta: dict) -> None:
-                require_match(meta.get("fingerprint", {}), fp, run_dir=path)
-
-            restored = store.restore_newest(states, set_aside=True, check_meta=same_run)
-            if restored is not None:
-                meta = restored.meta
-                states, step = restored.state, restored.step
-                rows, curves = list(meta["metrics"]), list(meta["curves"])
-                kept = set(store.steps())
-                values = {int(s): v for s, v in meta["selection"].items() if int(s) in kept}
-            metrics_path = os.path.join(path, wlogs.METRICS_FILE)
-            curves_path = os.path.join(path, wlogs.CURVES_FILE)
-            wlogs.write_jsonl(metrics_path, rows)
-            if evaluate_fn is not None or curves:
-                wlogs.write_jsonl(curves_path, curves)
-            if tensorboard:
-                try:
-                    tb = wlogs.TensorBoardLog.rebuilt(os.path.join(path, wlogs.TB_DIR), seeds,
-                                                      rows, curves)
-                except ImportError:
-                    warnings.warn("tensorboardX is not installed: no TensorBoard events "
-                                  f"(every row is in {wlogs.METRICS_FILE})", stacklevel=2)
-            wandb_kw = wlogs.wandb_settings(wandb)
-            if wandb_kw is not None:
-                wb = wlogs.WandbLog(wandb_kw, run_dir=path, run_id=doc["run_id"],
-                                    config={k: doc[k] for k in wruns.PARTS}, seeds=seeds)
-
-        def checkpoint(at: int, value: float | None) -> None:
-            values[at] = value
-            meta = {"format": 1, "fingerprint": dict(fp.parts), "digest": fp.digest,
-                    "seeds": seeds, "finished": at >= config.steps,
-                    "selection_key": best_key,
-                    "selection": {str(s): v for s, v in sorted(values.items())},
-                    "metrics": rows, "curves": curves, "software": software}
-            store.save(at, states, meta)
-            for s in store.retain(config.keep_last, config.keep_best,
-                                  {s: (math.nan if v is None else v)
-                                   for s, v in values.items()}):
-                values.pop(s, None)
-            if tb is not None:
-                tb.flush()
-
-        def selection_value() -> tuple[float | None, list[float]]:
-            per_seed = np.asarray(trainer.val_losses(states), np.float64)
-            mean = float(per_seed.mean())
-            return (None if math.isnan(mean) else mean), per_seed.tolist()
-
-        end = config.steps if stop_at is None else min(int(stop_at), config.steps)
-        if progress and step < end:
-            bar = wlogs.TrainProgress(config.steps, step, policy.name)
-        chunk_time = eval_time = 0.0
-        last_saved = step if store is not None and step in values else None
-        while step < end:
-            n = min(config.log_every, end - step, config.ckpt_every - step % config.ckpt_every)
-            if evaluate_every is not None:
-                n = min(n, evaluate_every - step % evaluate_every)
-            if max_seconds is not None:
-                evals = evaluate_fn is not None and _due(step + n, evaluate_every, config.steps)
-                need = chunk_time + (eval_time if evals else 0.0) + safety_seconds
-                if time.monotonic() - t_start + need > max_seconds:
-                    break
-            if bar is not None:
-                bar.chunk_start()
-            t0 = time.perf_counter()
-            states, m = trainer.train_chunks(states, n)
-            m = jax.device_get(m)
-            dt = time.perf_counter() - t0
-            chunk_time = max(chunk_time, dt)
-            if first_chunk_seconds is None:
-                first_chunk_seconds = dt
-            step += n
-            rec = _metric_row(step, m)
-            due_ckpt = step % config.ckpt_every == 0 or step >= config.steps
-            value = None
-            if due_ckpt:
-                value, per_seed = selection_value()
-                rec[best_key] = math.nan if value is None else value
-                rec[f"{best_key}_per_seed"] = per_seed
-            crow = None
-            if evaluate_fn is not None and _due(step, evaluate_every, config.steps):
-                crow = _evaluate(evaluate_fn, step, trainer.eval_params(states), len(seeds))
-                eval_time = max(eval_time, crow["eval_seconds"])
-                curves.append(crow)
-            rows.append(rec)
-            if due_ckpt and store is not None:
-                checkpoint(step, value)
-                last_saved = step
-            if metrics_path is not None:
-                wlogs.append_jsonl(metrics_path, rec)
-                if crow is not None:
-                    wlogs.append_jsonl(curves_path, crow)
-            for sink in (tb, wb):
-                if sink is not None:
-                    sink.write(rec, "train")
-                    if crow is not None:
-                        sink.write(crow, "eval")
-            if bar is not None:
-                bar.chunk_done(n, dt, rec["loss"])
-        finished = step >= config.steps
-        if not finished and store is not None and last_saved != step:
-            checkpoint(step, selection_value()[0])
-    finally:
-        for closer in (bar, tb, wb):
-            if closer is not None:
-                closer.close()
-        if lock is not None:
-            lock.release()
-    return FitResult(states=states, trainer=trainer, finished=finished, step=step, run_dir=path,
-                     fingerprint=fp, best_key=best_key, curves=tuple(curves),
-                     first_chunk_seconds=first_chunk_seconds)
+    job = Job(name=policy.name, fingerprint=training_fingerprint(policy, config, dataset, seeds),
+              members=tuple(seeds), start=start, steps=config.steps,
+              log_every=config.log_every, ckpt_every=config.ckpt_every,
+              keep_last=config.keep_last, keep_best=config.keep_best,
+              best_key=selection_key(val_ds))
+    out = drive(job, run_dir, resume=resume, restart=restart, progress=progress,
+                max_seconds=max_seconds, safety_seconds=safety_seconds, stop_at=stop_at,
+                evaluate_every=evaluate_every, evaluate_fn=evaluate_fn,
+                tensorboard=tensorboard, wandb=wandb, started=t_start)
+    return FitResult(states=out.states, trainer=trainers[0], finished=out.finished,
+                     step=out.step, run_dir=out.run_dir, fingerprint=out.fingerprint,
+                     best_key=out.best_key, curves=out.curves,
+                     first_chunk_seconds=out.first_chunk_seconds)
 
 
 # ----------------------------------------------------------------------------- load
@@ -726,6 +891,11 @@ def load(
         raise RunDirError(f"run directory {path} does not exist")
     doc = wruns.read_config(path)
     fp = wruns.saved_fingerprint(doc)
+    other = sorted(set(fp.parts) - set(wruns.PARTS))
+    if other:
+        raise RunDirError(f"{path} is not a run of wpjax.train.fit (its fingerprint also has "
+                          f"the parts {other}, e.g. a program of experiments.sweep): load reads "
+                          "fit runs only")
     if isinstance(expect_fingerprint, str):
         if expect_fingerprint != fp.digest:
             raise FingerprintMismatch(
