@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -172,13 +173,19 @@ def _label(cfg: Mapping[str, Any]) -> str:
 class Problem:
     """Pure per-point pieces of one program (everything vmappable over the sweep axis).
 
-    init(hp, key) -> state; chunk(hp, state) -> (state, metrics of the chunk);
-    evaluate(hp, state, key) -> {name: scalar}. `hp` maps grid axis names to traced scalars.
+    init(hp, key) -> state; chunk(hp, state, n_steps) -> (state, metrics {name: (n_steps,)},
+    "loss" among them; `n_steps` is a Python int); evaluate(hp, state, key) -> {name: scalar}.
+    `hp` maps grid axis names to traced scalars. `train_parts`: what determines the training
+    besides the grid and the seeds, as fingerprint parts ("policy", "train", "dataset": see
+    `wpjax.fingerprint`); `eval_parts`: what determines the evaluation (env, n_envs, ...).
+    Both enter the program's fingerprint; a run directory needs `train_parts`.
     """
 
     init: Callable[[dict[str, jax.Array], jax.Array], PyTree]
-    chunk: Callable[[dict[str, jax.Array], PyTree], tuple[PyTree, PyTree]]
+    chunk: Callable[[dict[str, jax.Array], PyTree, int], tuple[PyTree, PyTree]]
     evaluate: Callable[[dict[str, jax.Array], PyTree, jax.Array], dict[str, jax.Array]]
+    train_parts: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    eval_parts: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def _engine_problem(
@@ -188,13 +195,14 @@ def _engine_problem(
     base: Mapping[str, Any],
     static: Mapping[str, Any],
     *,
-    steps_per_chunk: int,
     n_envs: int,
     max_steps: int | None,
     mesh: Any,
 ) -> Problem:
     """Problem on the real engine: make_train(policy, train_cfg, dataset) + evaluate.rollout."""
+    from wpjax import configs
     from wpjax import evaluate as wevaluate
+    from wpjax import fingerprint as wfingerprint
     from wpjax import train as wtrain
 
     def setup(hp):
@@ -206,10 +214,8 @@ def _engine_problem(
     def init(hp, key):
         return setup(hp)[1].init_state(key)
 
-    def chunk(hp, state):
-        _, trainer = setup(hp)
-        state, metrics = trainer.train_chunk(state, steps_per_chunk)
-        return state, {"loss": jnp.mean(metrics["loss"])}
+    def chunk(hp, state, n_steps):
+        return setup(hp)[1].train_chunk(state, n_steps)
 
     def evaluate(hp, state, key):
         policy, trainer = setup(hp)
@@ -222,7 +228,13 @@ def _engine_problem(
             "length": jnp.mean(rec.length.astype(jnp.float32)),
         }
 
-    return Problem(init, chunk, evaluate)
+    fixed = apply_overrides(base, static)  # the configs before the grid's traced values
+    train_parts = {"policy": wfingerprint.policy_part(build_policy(fixed["policy"])),
+                   "train": configs.encode(fixed["train"], where="train"),
+                   "dataset": wfingerprint.dataset_digest(dataset)}
+    eval_parts = {"env": type(env).__name__, "n_envs": int(n_envs),
+                  "episode_length": None if max_steps is None else int(max_steps)}
+    return Problem(init, chunk, evaluate, train_parts=train_parts, eval_parts=eval_parts)
 
 
 # -- toy target: a 1-D reach env, scripted demos, a small MLP policy ------------------------
@@ -312,14 +324,13 @@ def build_target(args: argparse.Namespace, static: Mapping[str, Any], mesh: Any)
     """Problem for one program of the chosen --target."""
     from wpjax import train as wtrain
 
-    steps_per_chunk = max(1, args.steps // args.chunks)
     if args.target == "toy":
         base = {"train": wtrain.TrainConfig(steps=args.steps, batch_size=32, lr=3e-3,
                                             grad_clip=None),
                 "policy": ToyPolicyConfig()}
         return _engine_problem(toy_policy, toy_dataset(key=jax.random.PRNGKey(0)), ToyReach(),
-                               base, static, steps_per_chunk=steps_per_chunk,
-                               n_envs=args.n_envs, max_steps=args.eval_steps, mesh=mesh)
+                               base, static, n_envs=args.n_envs, max_steps=args.eval_steps,
+                               mesh=mesh)
     if args.target == "pusht":
         import importlib
 
@@ -342,8 +353,8 @@ def build_target(args: argparse.Namespace, static: Mapping[str, Any], mesh: Any)
         train_cfg = dataclasses.replace(train_cfg, steps=args.steps)
         base = {"train": train_cfg, "policy": policy_cfg}
         return _engine_problem(lambda c: algos.make_policy(args.method, c), dataset,
-                               pusht.PushT(), base, static, steps_per_chunk=steps_per_chunk,
-                               n_envs=args.n_envs, max_steps=args.eval_steps, mesh=mesh)
+                               pusht.PushT(), base, static, n_envs=args.n_envs,
+                               max_steps=args.eval_steps, mesh=mesh)
     raise SystemExit(f"unknown --target {args.target!r}")
 
 
@@ -360,7 +371,7 @@ def traceable_axes(problem: Problem, hp: Mapping[str, np.ndarray]) -> tuple[list
         def f(x, concrete=concrete, name=name):
             h = {**concrete, name: x}
             s = problem.init(h, key)
-            s, _ = problem.chunk(h, s)
+            s, _ = problem.chunk(h, s, 1)
             return problem.evaluate(h, s, key)
 
         try:
@@ -372,12 +383,50 @@ def traceable_axes(problem: Problem, hp: Mapping[str, np.ndarray]) -> tuple[list
     return ok, bad
 
 
-def _manager(ckpt_dir: Path):
-    import orbax.checkpoint as ocp
+PROGRAMS_DIR = "programs"
+SWEEP_OUTPUTS = (PROGRAMS_DIR, "sweep.md", "sweep.csv", "sweep.json", "results.json",
+                 "results.csv", "sweep.png", "run_info.json")
+"""What a sweep writes in its run directory (besides its lock): removed by `--restart`."""
 
-    return ocp.CheckpointManager(
-        ckpt_dir.resolve(), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
-    )
+
+def _hp_values(values: np.ndarray) -> list[float]:
+    """Per-point values of a grid axis as they enter the program (float32), each written as
+    the shortest decimal that names it (0.003, not 0.003000000026)."""
+    return [float(str(np.float32(v))) for v in np.asarray(values, np.float32)]
+
+
+def _key_data(key: jax.Array) -> list[int]:
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return np.asarray(key).astype(np.int64).ravel().tolist()
+
+
+def program_fingerprint(
+    problem: Problem,
+    hp: Mapping[str, np.ndarray],
+    seeds: np.ndarray,
+    *,
+    steps_per_chunk: int,
+    chunks: int,
+    padded_points: int,
+    eval_key: jax.Array,
+    extra: Mapping[str, Any] | None = None,
+) -> Any:
+    """`wpjax.fingerprint.Fingerprint` of one program: `problem.train_parts` (policy, train,
+    dataset), the seed of every point and, under "sweep", the per-point grid values, the
+    chunking, the padded point count (a multiple of the sweep-axis devices: the checkpointed
+    states hold the padding), the evaluation (`problem.eval_parts` and its key) and `extra`
+    (what `run_sweep` adds: the target, the separate axes, this program's static values)."""
+    from wpjax.fingerprint import Fingerprint
+
+    sweep_part = {"hp": {k: _hp_values(v) for k, v in hp.items()},
+                  "steps_per_chunk": int(steps_per_chunk), "chunks": int(chunks),
+                  "padded_points": int(padded_points),
+                  "evaluation": {**problem.eval_parts, "key": _key_data(eval_key)},
+                  **dict(extra or {})}
+    return Fingerprint.create({**problem.train_parts,
+                               "seeds": [int(s) for s in np.asarray(seeds)],
+                               "sweep": sweep_part})
 
 
 def run_program(
@@ -386,19 +435,32 @@ def run_program(
     seeds: np.ndarray,
     *,
     mesh: Any,
+    steps_per_chunk: int,
     chunks: int,
     eval_key: jax.Array,
     progress: bool = True,
-    ckpt_dir: Path | None = None,
+    run_dir: str | Path | None = None,
     resume: bool = False,
-    deadline: float | None = None,
+    max_seconds: float | None = None,
+    started: float | None = None,
+    extra: Mapping[str, Any] | None = None,
+    name: str = "sweep",
 ) -> tuple[dict[str, np.ndarray] | None, dict[str, float]]:
     """All points of one program -> ({metric: (n_points,)}, timings); padded, sharded, unpadded.
 
-    With `ckpt_dir`, the (sharded) train states are saved with orbax after every chunk and,
-    with `resume`, restored from the latest save. Past `deadline` (time.time()) the program
-    stops after the current chunk and returns (None, timings): rerun with --resume.
+    hp: {axis name: (n_points,)}, seeds: (n_points,). The points train through
+    `wpjax.train.drive` as the members of one `Job` (`chunks` chunks of `steps_per_chunk`
+    steps, each one `sharding.sweep_map` program over the padded, sharded sweep axis) and are
+    evaluated at the last step, as its `evaluate_fn`. With `run_dir` that is a `fit`-style run
+    directory (`wpjax.runs`): locked, fingerprinted (`program_fingerprint`), a verified
+    checkpoint per chunk with the metric and evaluation rows; `resume` continues it only when
+    the fingerprint matches (else `wpjax.errors.FingerprintMismatch`), and a finished one gives
+    its recorded results without training or evaluating again. `max_seconds` (counted from
+    `started`, a `time.monotonic()`; default now) stops it, checkpointed, before a chunk that
+    would pass it: then (None, timings), and a call with `resume` goes on.
     """
+    from wpjax import train as wtrain
+
     n = int(seeds.shape[0])
     axis_size = mesh.shape["sweep"] if mesh is not None else 1
     tree = {"hp": {k: jnp.asarray(v) for k, v in hp.items()},
@@ -406,68 +468,128 @@ def run_program(
     tree, _ = sharding.pad_leading(tree, axis_size)
     if mesh is not None:
         tree = sharding.shard_leading(tree, mesh, "sweep")
+    padded = sharding.padded_size(n, axis_size)
+    steps = chunks * steps_per_chunk
     timings: dict[str, float] = {}
 
     def init_fn(x):
         return problem.init(x["hp"], x["key"])
 
-    def chunk_fn(x):
-        return problem.chunk(x[0]["hp"], x[1])
-
     def eval_fn(x, k):
         return problem.evaluate(x[0]["hp"], x[1], k)
 
-    t0 = time.time()
-    states = sharding.sweep_map(init_fn, tree, mesh=mesh)
-    jax.block_until_ready(states)
-    timings["init_s"] = time.time() - t0
-    losses: list[list[float]] = []
-    mgr = _manager(ckpt_dir) if ckpt_dir is not None else None
-    done = 0
-    if mgr is not None and resume and mgr.latest_step() is not None:
-        import orbax.checkpoint as ocp
+    chunk_fns: dict[int, Callable] = {}  # one function object per chunk length: compiled once
 
-        step = mgr.latest_step()
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, states)
-        got = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
-        states, done = got["state"], int(got["meta"]["chunks_done"])
-        losses = [list(v) for v in got["meta"]["losses"]]
-    t0 = time.time()
-    for i in cli.progress(range(done, chunks), desc="sweep chunks", enabled=progress,
-                          initial=done, total=chunks):
-        states, m = sharding.sweep_map(chunk_fn, (tree, states), mesh=mesh)
-        losses.append([float(x) for x in np.asarray(sharding.to_host(m["loss"]))])
-        if mgr is not None:
-            import orbax.checkpoint as ocp
+    def chunk_fn(n_steps: int) -> Callable:
+        if n_steps not in chunk_fns:
+            chunk_fns[n_steps] = lambda x: problem.chunk(x[0]["hp"], x[1], n_steps)
+        return chunk_fns[n_steps]
 
-            mgr.save(i + 1, args=ocp.args.Composite(
-                state=ocp.args.StandardSave(states),
-                meta=ocp.args.JsonSave({"chunks_done": i + 1, "losses": losses})), force=True)
-            mgr.wait_until_finished()
-        if deadline is not None and time.time() > deadline and i + 1 < chunks:
-            timings["train_s"] = time.time() - t0
-            return None, timings
-    jax.block_until_ready(states)
-    timings["train_s"] = time.time() - t0
-    t0 = time.time()
-    ev = sharding.sweep_map(eval_fn, (tree, states), eval_key, mesh=mesh)
-    ev = sharding.to_host(ev)
-    timings["eval_s"] = time.time() - t0
-    out = {k: np.asarray(v)[:n] for k, v in ev.items()}
-    out["loss"] = np.asarray(losses[-1])[:n]
-    out["loss_first_chunk"] = np.asarray(losses[0])[:n]
+    def init():
+        t0 = time.time()
+        states = sharding.sweep_map(init_fn, tree, mesh=mesh)
+        jax.block_until_ready(states)
+        timings["init_s"] = time.time() - t0
+        return states
+
+    def train(states, n_steps):
+        t0 = time.time()
+        states, metrics = sharding.sweep_map(chunk_fn(n_steps), (tree, states), mesh=mesh)
+        metrics = sharding.to_host(metrics)
+        timings["train_s"] = timings.get("train_s", 0.0) + time.time() - t0
+        return states, metrics
+
+    def evaluate(step, states):
+        return sharding.to_host(sharding.sweep_map(eval_fn, (tree, states), eval_key, mesh=mesh))
+
+    program = wtrain.Program(init=init, train=train, eval_params=lambda states: states,
+                             abstract=lambda: sharding.sweep_shapes(init_fn, tree, mesh=mesh))
+    fp = program_fingerprint(problem, hp, seeds, steps_per_chunk=steps_per_chunk,
+                             chunks=chunks, padded_points=padded, eval_key=eval_key, extra=extra)
+    job = wtrain.Job(name=name, fingerprint=fp, members=tuple(range(padded)),
+                     start=lambda: program, steps=steps, log_every=steps_per_chunk,
+                     ckpt_every=steps_per_chunk, keep_last=2, keep_best=0, best_key=None)
+    res = wtrain.drive(job, run_dir, resume=resume, progress=progress, max_seconds=max_seconds,
+                       started=started, evaluate_every=steps, evaluate_fn=evaluate,
+                       tensorboard=False, wandb=False)
+    if res.first_chunk_seconds is not None:
+        timings["first_chunk_s"] = res.first_chunk_seconds
+    if not res.finished:
+        return None, timings
+    final = res.curves[-1]  # the evaluation at the last step (recorded, when restored)
+    timings["eval_s"] = final["eval_seconds"]
+    out = {k: np.asarray(v)[:n] for k, v in final.items()
+           if k not in ("step", "time", "eval_seconds")}
+    out["loss"] = np.asarray(res.metrics[-1]["loss_per_seed"])[:n]
+    out["loss_first_chunk"] = np.asarray(res.metrics[0]["loss_per_seed"])[:n]
     return out, timings
 
 
-def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = None,
-              deadline: float | None = None) -> dict[str, Any]:
+def _claim_run_dir(run_dir: Path, *, resume: bool, restart: bool) -> None:
+    """With the sweep's lock held: `restart` clears `SWEEP_OUTPUTS`; a directory that holds a
+    sweep is otherwise continued only with `resume`."""
+    held = [name for name in SWEEP_OUTPUTS if (run_dir / name).exists()]
+    if not held:
+        return
+    if restart:
+        for name in held:
+            p = run_dir / name
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+        return
+    if not resume:
+        raise SystemExit(f"--out {run_dir} holds a sweep ({', '.join(held)}): --resume "
+                         "continues it, --restart replaces it, or choose another --out")
+
+
+def _run_dir_error(e: Exception, run_dir: Path, label: str) -> SystemExit:
+    """A run-directory error of one program as the command line's one-line error."""
+    from wpjax.errors import FingerprintMismatch
+
+    if isinstance(e, FingerprintMismatch) and e.differences:
+        shown = "; ".join(str(d) for d in e.differences[:3])
+        more = f" (and {len(e.differences) - 3} more)" if len(e.differences) > 3 else ""
+        return SystemExit(f"--out {run_dir}: its program {label} was run with other settings: "
+                          f"{shown}{more}; choose another --out, or --restart to replace it")
+    return SystemExit(f"--out {run_dir}: {' '.join(str(e).split())}")
+
+
+def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = None, *,
+              started: float | None = None) -> dict[str, Any]:
     """Run every program of `spec`; rows (one per point), timings, mesh, `complete` flag.
 
-    Each program's finished results are kept in `run_dir/programs/<i>/result.json`; with
-    `args.resume` finished programs are skipped and an unfinished one resumes from its
-    checkpoint.
+    With `run_dir` (locked while this runs: `wpjax.runlock`), each program trains in
+    `run_dir/programs/<i>/` through `run_program` (a `wpjax.train.drive` run directory). A
+    `run_dir` that holds a sweep is continued with `args.resume` (finished programs give their
+    recorded results, an unfinished one resumes from its last checkpoint; other settings are
+    refused, naming what differs) or replaced with `args.restart`; otherwise refused.
+    `args.max_seconds` is the budget of the whole sweep, counted from `started` (a
+    `time.monotonic()`; default now).
     """
+    from wpjax.errors import RunDirError
+    from wpjax.runlock import RunLock
+
+    started = time.monotonic() if started is None else started
+    lock = None
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        lock = RunLock(run_dir)
+        try:
+            lock.acquire()
+        except RunDirError as e:
+            raise _run_dir_error(e, run_dir, "") from None
+    try:
+        if run_dir is not None:
+            _claim_run_dir(run_dir, resume=args.resume, restart=args.restart)
+        return _run_programs(args, spec, run_dir, started)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_programs(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None,
+                  started: float) -> dict[str, Any]:
+    from wpjax.errors import RunDirError
+
     hp, seeds, cfgs = spec.points()
     mesh = sharding.sweep_env_mesh(len(seeds))
     if args.n_envs % mesh.shape["env"]:
@@ -491,31 +613,30 @@ def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = 
     rows, timings = [], []
     complete = True
     eval_key = jax.random.PRNGKey(args.eval_seed)
+    steps_per_chunk = max(1, args.steps // args.chunks)
+    separate = {a.name: list(a.values) for a in spec.separate}
     for p_i, static in enumerate(programs):
-        pdir = None if run_dir is None else Path(run_dir) / "programs" / str(p_i)
-        done_file = None if pdir is None else pdir / "result.json"
-        if done_file is not None and args.resume and done_file.exists():
-            saved = rundir.load_json(done_file)
-            rows += saved["rows"]
-            timings.append(saved["timings"])
-            continue
+        label = f"{p_i} ({_label(static)})"
+        pdir = None if run_dir is None else run_dir / PROGRAMS_DIR / str(p_i)
         problem = build_target(args, static, mesh)
         t0 = time.time()
-        res, tm = run_program(problem, hp, seeds, mesh=mesh, chunks=args.chunks,
-                              eval_key=eval_key, progress=not args.no_progress,
-                              ckpt_dir=None if pdir is None else pdir / "ckpt",
-                              resume=args.resume, deadline=deadline)
+        try:
+            res, tm = run_program(
+                problem, hp, seeds, mesh=mesh, steps_per_chunk=steps_per_chunk,
+                chunks=args.chunks, eval_key=eval_key, progress=not args.no_progress,
+                run_dir=pdir, resume=args.resume, max_seconds=args.max_seconds,
+                started=started, name=f"sweep {_label(static)}",
+                extra={"target": args.target, "separate": separate, "program": dict(static)})
+        except RunDirError as e:
+            raise _run_dir_error(e, run_dir, label) from None
         tm["program_s"] = time.time() - t0
         tm = {"static": static, **tm}
         timings.append(tm)
         if res is None:
             complete = False
             break
-        prow = [{**static, **cfgs[i], "seed": int(seeds[i]),
-                 **{k: float(v[i]) for k, v in res.items()}} for i in range(len(seeds))]
-        rows += prow
-        if done_file is not None:
-            rundir.save_json(done_file, {"rows": prow, "timings": tm})
+        rows += [{**static, **cfgs[i], "seed": int(seeds[i]),
+                  **{k: float(v[i]) for k, v in res.items()}} for i in range(len(seeds))]
     return {"rows": rows, "timings": timings, "mesh": dict(mesh.shape), "moved_to_separate": moved,
             "spec": spec, "complete": complete}
 
@@ -558,7 +679,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--eval-steps", type=int, default=None,
                     help="episode length of the evaluation rollouts (default: the env's)")
     ap.add_argument("--max-seconds", type=float, default=None,
-                    help="stop (checkpointed) after the chunk that passes this wall budget")
+                    help="wall-clock budget of the whole sweep in seconds: checkpoint and stop "
+                         "before a chunk that would pass it (with 30 s to spare; 0: before the "
+                         "first); continue with --resume --out DIR")
+    ap.add_argument("--restart", action="store_true",
+                    help="replace the sweep in --out (its programs' checkpoints and tables) "
+                         "and start afresh")
     ap.add_argument("--distributed", action="store_true", help="jax.distributed.initialize first")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -567,12 +693,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     cli.check_seeds(args.seeds)
     if args.n_envs is None or args.n_envs < 1:
         raise SystemExit("--n-envs must be >= 1")
-    t_start = time.time()
+    t_start, started = time.time(), time.monotonic()
     spec = SweepSpec(tuple(range(args.seeds)), tuple(args.grid), tuple(args.separate))
     run_dir = rundir.make_run_dir("sweep", f"{args.target}-{args.preset}", out=args.out,
                                   resume=args.resume)
-    deadline = None if args.max_seconds is None else t_start + args.max_seconds
-    out = run_sweep(args, spec, run_dir, deadline)
+    out = run_sweep(args, spec, run_dir, started=started)
     spec = out["spec"]
     if not out["complete"]:
         print(f"stopped at the --max-seconds budget; continue with: python -m experiments.sweep "

@@ -1,8 +1,11 @@
-"""wpjax.sharding: padding helpers in-process; sharded == unsharded on 4 fake CPU devices."""
+"""wpjax.sharding and experiments.sweep: padding helpers in-process; sharded == unsharded on 4
+fake CPU devices; the sweep trains through wpjax.train.drive (run directories, resume)."""
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -14,7 +17,7 @@ import numpy as np
 import pytest
 
 from experiments import sweep
-from wpjax import sharding
+from wpjax import checkpoint, errors, runlock, sharding, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,7 +144,7 @@ def test_traceable_axes_detects_python_control_flow():
             return hp["a"]
         return hp["a"] * 2
 
-    prob = sweep.Problem(init=init, chunk=lambda hp, s: (s, {"loss": s}),
+    prob = sweep.Problem(init=init, chunk=lambda hp, s, n: (s, {"loss": s}),
                          evaluate=lambda hp, s, k: {"score": s})
     ok, bad = sweep.traceable_axes(prob, {"a": np.ones(2, np.float32), "b": np.ones(2, np.float32)})
     assert ok == ["a"] and bad == ["b"]
@@ -149,40 +152,154 @@ def test_traceable_axes_detects_python_control_flow():
 
 SWEEP_ARGS = ["--target", "toy", "--seeds", "2", "--grid", "train.lr=3e-3,1e-2", "--steps", "20",
               "--chunks", "2", "--n-envs", "8", "--no-progress"]
+METRICS = ("score", "success", "loss", "loss_first_chunk", "length")
+
+
+class Killed(BaseException):
+    """Stands for the process dying at that point (no cleanup of the checkpoint code runs)."""
+
+
+def kill_after_step(at):
+    """A CheckpointStore.save that dies right after committing step `at`."""
+    real = checkpoint.CheckpointStore.save
+
+    def save(self, step, state, meta):
+        real(self, step, state, meta)
+        if step == at:
+            raise Killed
+
+    return save
+
 
 SWEEP_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import jax
     jax.config.update("jax_numpy_dtype_promotion", "standard")
+    sys.path.insert(0, "tests")
     from experiments import sweep
+    from wpjax import checkpoint
+    from test_sharding import Killed, kill_after_step
     assert len(jax.devices()) == 4
-    out = sweep.main(sys.argv[2:] + ["--out", sys.argv[1]])
+    argv = sys.argv[2:] + ["--out", sys.argv[1]]
+    checkpoint.CheckpointStore.save, real = kill_after_step(10), checkpoint.CheckpointStore.save
+    try:
+        sweep.main(argv)
+        raise AssertionError("expected the kill")
+    except Killed:
+        pass
+    checkpoint.CheckpointStore.save = real
+    out = sweep.main(argv + ["--resume"])
     assert out["mesh"] == {"sweep": 4, "env": 1}, out["mesh"]
     print("ROWS=" + json.dumps(out["rows"]))
     """
 )
 
 
-def test_sweep_cli_toy_and_sharded_equals_unsharded(tmp_path):
-    out = sweep.main(SWEEP_ARGS + ["--out", str(tmp_path / "one")])
-    rows = out["rows"]
+def assert_rows_close(a_rows, b_rows, rtol):
+    assert len(a_rows) == len(b_rows)
+    for a, b in zip(a_rows, b_rows):
+        assert a["train.lr"] == b["train.lr"] and a["seed"] == b["seed"]
+        for k in METRICS:
+            assert abs(a[k] - b[k]) <= rtol * max(1.0, abs(a[k])), (k, a, b)
+
+
+@pytest.fixture(scope="module")
+def toy_sweep(tmp_path_factory):
+    """An uninterrupted toy sweep (2 lr x 2 seeds, 2 chunks of 10 steps): its dir and rows."""
+    d = tmp_path_factory.mktemp("sweep") / "one"
+    return d, sweep.main(SWEEP_ARGS + ["--out", str(d)])["rows"]
+
+
+def test_sweep_cli_toy_outputs_and_its_program_run_directories(toy_sweep):
+    d, rows = toy_sweep
     assert len(rows) == 4 and {r["seed"] for r in rows} == {0, 1}
     for name in ("sweep.md", "sweep.csv", "sweep.json", "results.json", "results.csv",
                  "sweep.png", "run_info.json"):
-        assert (tmp_path / "one" / name).exists(), name
-    md = (tmp_path / "one" / "sweep.md").read_text()
+        assert (d / name).exists(), name
+    md = (d / "sweep.md").read_text()
     assert "| Configuration | score | success | loss |" in md and "train.lr=0.01" in md
     assert all(r["loss"] < r["loss_first_chunk"] for r in rows)  # training went down
-    # stop after the first chunk (budget 0 s), then resume: same numbers as the straight run
-    part = sweep.main(SWEEP_ARGS + ["--out", str(tmp_path / "res"), "--max-seconds", "0"])
+    # the one program trained through wpjax.train.drive: a fit-style run directory
+    prog = d / "programs" / "0"
+    assert checkpoint.CheckpointStore(prog / "ckpt").steps() == [10, 20]
+    doc = json.loads((prog / "config.json").read_text())
+    assert doc["seeds"] == [0, 1, 0, 1]
+    assert doc["sweep"]["hp"] == {"train.lr": [3e-3, 3e-3, 1e-2, 1e-2]}
+    assert doc["sweep"]["chunks"] == 2 and doc["sweep"]["evaluation"]["n_envs"] == 8
+    metrics = [json.loads(s) for s in open(prog / "metrics.jsonl")]
+    assert [m["step"] for m in metrics] == [10, 20]
+    assert [r["loss"] for r in rows] == pytest.approx(metrics[-1]["loss_per_seed"], rel=1e-12)
+    curves = [json.loads(s) for s in open(prog / "curves.jsonl")]
+    assert [c["step"] for c in curves] == [20]
+    assert [r["score"] for r in rows] == curves[0]["score"]
+    assert not (d / runlock.LOCK_NAME).exists() and not (prog / runlock.LOCK_NAME).exists()
+    with pytest.raises(errors.RunDirError, match="not a run of wpjax.train.fit"):
+        train.load(prog)
+
+
+def test_a_stopped_or_killed_sweep_resumes_to_the_same_numbers(toy_sweep, tmp_path, monkeypatch):
+    d = tmp_path / "res"
+    # a budget of 0 s: stopped before the first chunk, no tables
+    part = sweep.main(SWEEP_ARGS + ["--out", str(d), "--max-seconds", "0"])
     assert part["complete"] is False and part["table"] is None
-    assert not (tmp_path / "res" / "sweep.md").exists()
-    full = sweep.main(SWEEP_ARGS + ["--out", str(tmp_path / "res"), "--resume"])
+    assert not (d / "sweep.md").exists()
+    # killed right after the checkpoint of chunk 1 (step 10 of 20), then resumed
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint.CheckpointStore, "save", kill_after_step(10))
+        with pytest.raises(Killed):
+            sweep.main(SWEEP_ARGS + ["--out", str(d), "--resume"])
+    assert checkpoint.CheckpointStore(d / "programs" / "0" / "ckpt").steps() == [0, 10]
+    full = sweep.main(SWEEP_ARGS + ["--out", str(d), "--resume"])
     assert full["complete"] is True
-    for a, b in zip(rows, full["rows"]):
-        for k in ("score", "success", "loss", "loss_first_chunk", "length"):
-            assert abs(a[k] - b[k]) < 1e-5 * max(1.0, abs(a[k])), (k, a, b)
+    assert_rows_close(toy_sweep[1], full["rows"], 1e-6)
+    # a finished sweep resumed: its recorded results, nothing trained or evaluated again
+    monkeypatch.setattr(sharding, "sweep_map", None)  # any call would fail
+    again = sweep.main(SWEEP_ARGS + ["--out", str(d), "--resume"])
+    assert again["rows"] == full["rows"]
+
+
+def _sweep_error(argv, capsys):
+    """The one-line error of a sweep command line that must fail."""
+    with pytest.raises(SystemExit) as e:
+        sweep.main(argv)
+    message = e.value.code if isinstance(e.value.code, str) else capsys.readouterr().err
+    assert len(message.strip().splitlines()) == 1 and "Traceback" not in message, message
+    return message
+
+
+def test_a_sweep_run_directory_is_refused_replaced_or_locked(toy_sweep, tmp_path, capsys):
+    d = tmp_path / "copy"
+    shutil.copytree(toy_sweep[0], d)
+    out = ["--out", str(d)]
+    err = _sweep_error(SWEEP_ARGS + out, capsys)
+    assert "holds a sweep" in err and "--resume continues it, --restart replaces it" in err
+    other = [a.replace("3e-3,1e-2", "3e-3,2e-2") for a in SWEEP_ARGS]
+    err = _sweep_error(other + out + ["--resume"], capsys)
+    assert "program 0 (base) was run with other settings: sweep.hp.train.lr: " in err, err
+    assert "[0.003, 0.003, 0.01, 0.01] in the checkpoint" in err and "--restart" in err
+    err = _sweep_error(SWEEP_ARGS + out + ["--resume", "--n-envs", "16"], capsys)
+    assert "sweep.evaluation.n_envs: 8 in the checkpoint, 16 asked" in err, err
+    # --restart: the old sweep's programs and tables are gone (stopped at once by the budget)
+    part = sweep.main(other + out + ["--restart", "--max-seconds", "0"])
+    assert part["complete"] is False and not (d / "sweep.md").exists()
+    assert checkpoint.CheckpointStore(d / "programs" / "0" / "ckpt").steps() == [0]
+    doc = json.loads((d / "programs" / "0" / "config.json").read_text())
+    assert doc["sweep"]["hp"]["train.lr"] == [3e-3, 3e-3, 2e-2, 2e-2]
+    code = ("import sys; from wpjax.runlock import RunLock; l = RunLock(sys.argv[1]).acquire();"
+            " print('held', flush=True); sys.stdin.read()")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    holder = subprocess.Popen([sys.executable, "-c", code, str(d)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        err = _sweep_error(SWEEP_ARGS + out + ["--resume"], capsys)
+        assert f"is in use by pid {holder.pid}" in err, err
+    finally:
+        holder.communicate("")
+
+
+def test_sweep_sharded_on_4_devices_resumes_to_the_unsharded_numbers(toy_sweep, tmp_path):
     env = dict(os.environ)
     env["JAX_PLATFORMS"] = "cpu"
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
@@ -193,11 +310,5 @@ def test_sweep_cli_toy_and_sharded_equals_unsharded(tmp_path):
         env=env, capture_output=True, text=True, timeout=400,
     )
     assert res.returncode == 0, res.stdout + res.stderr
-    import json
-
     rows4 = json.loads(res.stdout.split("ROWS=")[1].splitlines()[0])
-    assert len(rows4) == len(rows)
-    for a, b in zip(rows, rows4):
-        assert a["train.lr"] == b["train.lr"] and a["seed"] == b["seed"]
-        for k in ("score", "success", "loss", "length"):
-            assert abs(a[k] - b[k]) < 1e-4 * max(1.0, abs(a[k])), (k, a, b)
+    assert_rows_close(toy_sweep[1], rows4, 1e-4)

@@ -8,6 +8,8 @@ Everything here is generic over pytrees and works for any number of devices (1 i
 - `shard_leading`, `shard_env`, `replicate`: place pytrees with `NamedSharding`s.
 - `sweep_map(fn, stacked, *shared, mesh=...)`: `jit(vmap(fn))` over the sweep axis, sharded
   over `mesh[axis]`, padded and unpadded automatically; equals the unsharded `vmap`.
+- `sweep_shapes(fn, stacked, *shared, mesh=...)`: the shapes, dtypes and shardings of what
+  `sweep_map` returns, without running it (e.g. the template a checkpoint is restored into).
 - `init_distributed(...)`: `jax.distributed.initialize` for several hosts (no-op on one).
 - `to_host(tree)`: numpy copies, gathering across processes when arrays span hosts.
 
@@ -246,3 +248,30 @@ def sweep_map(
     shared = replicate(shared, mesh) if shared else shared
     out = _compiled(fn, mesh, axis, len(shared))(padded, *shared)
     return unpad_leading(out, n)
+
+
+def sweep_shapes(
+    fn: Callable[..., PyTree],
+    stacked: PyTree,
+    *shared: Any,
+    mesh: Mesh | None = None,
+    axis: str = "sweep",
+) -> PyTree:
+    """ShapeDtypeStructs of `sweep_map(fn, stacked, *shared, mesh=mesh, axis=axis)`, traced only.
+
+    With `mesh`, `stacked`'s leading axis must be a multiple of `mesh[axis]` (as after
+    `pad_leading`; then `sweep_map` returns no padding) and every output carries the sharding
+    `sweep_map` gives it, `NamedSharding(mesh, P(axis))`; without, no sharding (the default
+    device).
+    """
+    n = _leading(stacked, "stacked")
+    out = jax.eval_shape(jax.vmap(fn, in_axes=(0,) + (None,) * len(shared)), stacked, *shared)
+    if mesh is None:
+        return out
+    if axis not in mesh.shape:
+        raise ValueError(f"axis {axis!r} is not an axis of mesh {dict(mesh.shape)}")
+    if n % mesh.shape[axis]:
+        raise ValueError(f"stacked's leading axis {n} must be a multiple of mesh[{axis!r}] = "
+                         f"{mesh.shape[axis]}; use pad_leading")
+    sh = NamedSharding(mesh, P(axis))
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), out)
