@@ -21,7 +21,9 @@ Scale-out: the sweep axis is sharded over a (sweep, env) mesh of all devices
 small sweep still uses every device by splitting the parallel envs); the padded points
 (the sweep axis is padded to a multiple of the sweep-axis device count) are dropped.
 `--distributed` calls `jax.distributed.initialize` first (several hosts; needs the usual
-JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID or an auto-detected cluster).
+JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID or an auto-detected cluster);
+a sweep over several processes is refused for now: its checkpoints (`wpjax.checkpoint`)
+read every array on one host.
 
 Each point runs: `init_state` (wpjax.train.make_train) -> `--chunks` x `train_chunk(steps /
 chunks)` -> `wpjax.evaluate` rollout on `--n-envs` parallel envs with the trained (EMA) params.
@@ -30,6 +32,15 @@ Outputs in the run directory: results.json/.csv (one row per point), sweep.md/.c
 Targets: `toy` (a 1-D reach env + scripted demos + a small MLP policy defined here, CPU
 seconds; exercises the real train engine and evaluator) and `pusht` (envs.pusht.PushT, a
 dataset in our .npz format or DP's zarr, and `wpjax.algos.make_policy(--method, ...)`).
+
+Training runs through `wpjax.train.drive`, the driver of `wpjax.train.fit`: each program is
+a run directory `programs/<i>/` of fit's layout (config.json with the program's fingerprint,
+a verified checkpoint after every chunk, metrics.jsonl, curves.jsonl with the evaluation,
+run at the last step and recorded in its checkpoint), locked while it runs, as is the
+sweep's directory. `--resume` continues a sweep (finished programs give their recorded
+results; other settings are refused, naming what differs), `--restart` replaces it, and a
+directory that holds a sweep is refused otherwise. `--max-seconds` is fit's budget rule:
+checkpoint and stop before a chunk that would pass it.
 """
 
 from __future__ import annotations
@@ -569,6 +580,10 @@ def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = 
     from wpjax.runlock import RunLock
 
     started = time.monotonic() if started is None else started
+    if run_dir is not None and jax.process_count() > 1:
+        raise SystemExit(f"--distributed over {jax.process_count()} processes: a sweep's "
+                         "checkpoints read every array on one host (wpjax.checkpoint), which "
+                         "arrays spread over several hosts are not; run it on one host")
     lock = None
     if run_dir is not None:
         run_dir = Path(run_dir)

@@ -507,8 +507,9 @@ class Job:
     """What `drive` runs: a fingerprinted `Program` and its schedule.
 
     `name`: the progress bar's label. `fingerprint`: what determines the result, recorded in
-    config.json and every checkpoint (its parts must hold `wpjax.runs.PARTS`: policy, train,
-    dataset, seeds; other parts, such as a sweep's grid, are compared the same way).
+    config.json and every checkpoint; with a run directory its parts must hold
+    `wpjax.runs.PARTS` (policy, train, dataset, seeds), and further parts (a sweep's grid) are
+    compared on resume like those.
     `members`: labels of the member axis (`fit`: the seeds), for TensorBoard and wandb tags and
     the checkpoint meta. `start()`: the Program, called only once the run directory has
     accepted the fingerprint, so that a refused run builds nothing. `steps`, `log_every`,
@@ -604,6 +605,8 @@ def drive(
     Per chunk: `min(log_every, ckpt_every boundary, evaluate_every boundary, end)` steps; one
     metric row per chunk (means over members and steps, `loss_per_seed` per member); at every
     `ckpt_every` step and the last a checkpoint with the selection value (`Program.select`).
+    `evaluate_fn(step, Program.eval_params(states))` returns arrays whose leading axis is the
+    members. Without `run_dir` nothing is written or locked (the rows are in the result).
     """
     t_start = time.monotonic() if started is None else float(started)
     _check_drive_options(run_dir, restart, evaluate_every, evaluate_fn, wandb)
