@@ -263,8 +263,9 @@ def _sweep_error(argv, capsys):
     """The one-line error of a sweep command line that must fail."""
     with pytest.raises(SystemExit) as e:
         sweep.main(argv)
-    message = e.value.code if isinstance(e.value.code, str) else capsys.readouterr().err
-    assert len(message.strip().splitlines()) == 1 and "Traceback" not in message, message
+    message = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(message.splitlines()) == 1, message
+    assert message.startswith("python -m experiments.sweep: error: "), message
     return message
 
 
