@@ -68,7 +68,7 @@ __all__ = [
     "drive",
     "Job",
     "Program",
-    "Driven",
+    "DriveResult",
     "load",
     "Loaded",
     "selection_key",
@@ -538,7 +538,7 @@ class Job:
 
 
 @dataclasses.dataclass(frozen=True)
-class Driven:
+class DriveResult:
     """Outcome of `drive`: the states (restored or trained), the Program that made them, whether
     all `Job.steps` ran, the step reached, every metric row and curve row of the run (restored
     ones included) and the wall time of this call's first chunk (None when no chunk ran)."""
@@ -590,7 +590,7 @@ def drive(
     tensorboard: bool = True,
     wandb: bool | Mapping[str, Any] | None = None,
     started: float | None = None,
-) -> Driven:
+) -> DriveResult:
     """Train `job` in chunks from Python, in a locked, fingerprinted, checkpointed run directory.
 
     The one training driver of wpjax: `fit` (seeds of one policy) and `experiments.sweep`
@@ -755,9 +755,9 @@ def drive(
                 closer.close()
         if lock is not None:
             lock.release()
-    return Driven(states=states, program=program, finished=finished, step=step, run_dir=path,
-                  fingerprint=fp, best_key=best_key, metrics=tuple(rows), curves=tuple(curves),
-                  first_chunk_seconds=first_chunk_seconds)
+    return DriveResult(states=states, program=program, finished=finished, step=step,
+                       run_dir=path, fingerprint=fp, best_key=best_key, metrics=tuple(rows),
+                       curves=tuple(curves), first_chunk_seconds=first_chunk_seconds)
 
 
 def fit(
