@@ -68,6 +68,15 @@ SCRIPT = textwrap.dedent(
         assert out["w"].shape == (6, 3)
         np.testing.assert_allclose(out["w"], ref["w"], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(out["loss"], ref["loss"], rtol=1e-5, atol=1e-6)
+    shapes = sharding.sweep_shapes(train, hp, (x, y), mesh=mesh)  # traced only (2x2 mesh)
+    assert shapes["w"].shape == (6, 3) and shapes["loss"].dtype == out["loss"].dtype
+    want = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sweep"))
+    assert shapes["w"].sharding == want, shapes["w"].sharding
+    try:
+        sharding.sweep_shapes(train, hp, (x, y), mesh=sharding.make_mesh({"sweep": 4}))
+        raise AssertionError("expected ValueError")
+    except ValueError as e:
+        assert "multiple of mesh['sweep'] = 4" in str(e)
 
     # 2) rollouts: env axis sharded (1-D mesh) and seed x env sharded (2-D mesh)
     env, pol = PointEnv(), GainPolicy()
