@@ -96,21 +96,22 @@ def shutil_rm(p):
     shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
-def test_other_data_is_refused_and_a_finished_run_is_not_replaced_silently(tiny_run, tmp_path):
-    from experiments import protocol
-
+def test_other_data_is_refused_and_a_finished_run_is_not_replaced_silently(tiny_run, tmp_path,
+                                                                           user_error):
     data, run = tiny_run
     out = _copy(run, tmp_path)
     other = tmp_path / "other.npz"
     ds = wdata.load_npz(data)
     wdata.save_npz(other, wdata.EpisodeDataset.create(ds.obs + 1.0, ds.action,
                                                        ds.episode_ends))
-    with pytest.raises(protocol.ProtocolError, match="dataset.sha256"):
-        exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(other),
-                  "--out", str(out), "--resume"])
-    with pytest.raises(protocol.ProtocolError, match="holds a run: --resume continues it"):
-        exp.main(["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--data", str(data),
-                  "--out", str(out)])
+    args = ["--preset", "tiny", "--seeds", "2", "--methods", "dp_t", "--out", str(out)]
+    err = user_error(exp.main, [*args, "--data", str(other), "--resume"])
+    assert "holds a training run of other settings (dataset.sha256" in err
+    assert "choose a new --out, or --restart" in err
+    err = user_error(exp.main, [*args, "--data", str(data)])
+    assert "holds a run: --resume continues it, --restart replaces it" in err
+    err = user_error(exp.main, ["eval", "--run", str(tmp_path / "nothing")])
+    assert "not a table run directory" in err
 
 
 def test_curve_points_and_evaluation_equal_separate_ones_of_the_checkpoints(tiny_run):
