@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import sys
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
@@ -368,16 +367,3 @@ def bench_preset_flag(p: argparse.ArgumentParser, what: str = "configs") -> None
     tiny ones for a CPU check."""
     p.add_argument("--preset", choices=["paper", "quick"], default="paper",
                    help=f"paper (default): the paper's {what}; quick: tiny {what} (a CPU check)")
-
-
-# ----------------------------------------------------------------------------- progress
-
-
-def progress(iterable: Iterable[Any] | None = None, *, desc: str = "", total: int | None = None,
-             enabled: bool = True, **kw: Any) -> Any:
-    """tqdm bar on stderr (disabled when `enabled` is False or WPJAX_NO_TQDM=1)."""
-    from tqdm.auto import tqdm
-
-    disable = (not enabled) or os.environ.get("WPJAX_NO_TQDM") == "1"
-    return tqdm(iterable, desc=desc, total=total, disable=disable, dynamic_ncols=True,
-                file=sys.stderr, **kw)

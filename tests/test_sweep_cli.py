@@ -96,12 +96,12 @@ def test_kitchen_target_trains_a_bet_and_scores_it_with_the_kitchens_metrics(tmp
 
     def point(lr):
         s = problem.init({"train.lr": lr}, key)
-        s, m = problem.chunk({"train.lr": lr}, s)
+        s, m = problem.chunk({"train.lr": lr}, s, 2)
         return problem.evaluate({"train.lr": lr}, s, key), m
 
     ev, m = jax.eval_shape(point, jax.ShapeDtypeStruct((), jnp.float32))
     assert set(ev) == {*sweep.TARGET_METRICS["kitchen"], "length"}
-    assert all(v.shape == () for v in ev.values()) and m["loss"].shape == ()
+    assert all(v.shape == () for v in ev.values()) and m["loss"].shape == (2,)
 
 
 @pytest.mark.slow
