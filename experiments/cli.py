@@ -208,10 +208,10 @@ def add_demo_flags(
                         "the first checkpoint; continue with --resume --out DIR)")
 
 
-def collect_command(data: Path | None, default_name: str, write: Callable[[Path], Any]) -> Path:
-    """The `collect` command: `write(path)` the demos to --data (or `default_name` in the
-    working directory), refusing to overwrite an existing file."""
-    path = Path(data) if data else Path(default_name)
+def collect_command(data: Path | None, default: Path, write: Callable[[Path], Any]) -> Path:
+    """The `collect` command: `write(path)` the demos to --data, else to `default` (the file a
+    run without --data reads), refusing to overwrite an existing file."""
+    path = Path(data) if data else Path(default)
     if path.exists():
         raise UsageError(f"--data {path} exists; choose another --data")
     write(path)

@@ -1219,7 +1219,8 @@ def main(argv: list[str] | None = None) -> None:
         if args.command == "collect":
             preset = _preset(args)
             cli.collect_command(
-                args.data, f"kitchen_expert_{preset.n_demos}.npz", lambda path: load_or_collect(
+                args.data, default_data_path(preset.n_demos, args.data_seed),
+                lambda path: load_or_collect(
                     path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
             return
         try:

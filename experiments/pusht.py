@@ -299,6 +299,12 @@ PRESETS = {"quick": quick, "paper": paper, "tiny": tiny, "gpu": gpu, "cpu": cpu}
 # ----------------------------------------------------------------------------- data
 
 
+def default_data_path(n_demos: int, seed: int) -> Path:
+    """Where a run without --data keeps its scripted demos, and where `collect` writes them:
+    runs/pusht/demos/expert-<n>-seed<k>.npz."""
+    return rundir.RUNS / "pusht" / "demos" / f"expert-{n_demos}-seed{seed}.npz"
+
+
 def load_or_collect(
     path: Path, n_demos: int, *, seed: int, batch: int, progress: bool = True
 ) -> wdata.EpisodeDataset:
@@ -733,8 +739,7 @@ def run(args: argparse.Namespace) -> Path:
                              "pusht_cchi_v7_replay.zarr folder"):
             dataset = wdata.load_zarr(args.zarr)
     else:
-        data_path = args.data or (rundir.RUNS / "pusht" / "demos" /
-                                  f"expert-{preset.n_demos}-seed{args.data_seed}.npz")
+        data_path = args.data or default_data_path(preset.n_demos, args.data_seed)
         dataset = load_or_collect(Path(data_path), preset.n_demos, seed=args.data_seed,
                                   batch=preset.expert_batch)
     if dataset.obs.shape[1] != 20 or dataset.action.shape[1] != 2:
@@ -864,8 +869,9 @@ def main(argv: list[str] | None = None) -> None:
         preset = check_args(args)
         if args.command == "collect":
             n = args.n_demos or preset.n_demos
-            cli.collect_command(args.data, f"pusht_expert_{n}.npz", lambda path: load_or_collect(
-                path, n, seed=args.data_seed, batch=preset.expert_batch))
+            cli.collect_command(args.data, default_data_path(n, args.data_seed),
+                                lambda path: load_or_collect(path, n, seed=args.data_seed,
+                                                             batch=preset.expert_batch))
             return
         try:
             run(args)
