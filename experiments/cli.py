@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
+from wpjax.errors import UserError
 from wpjax.sampling import ATTN_IMPLS, DTYPES, GELUS, SamplingOptions, parse_sampler
 
 T = TypeVar("T")
@@ -58,12 +59,13 @@ def user_errors(what: str, fix: str = "") -> Iterator[None]:
 
 
 def user_errors_exit(prog: str, fn: Callable[[], T]) -> T:
-    """`fn()`, with a `UsageError` or a `SystemExit` that carries a message printed as one
+    """`fn()`, with a `UsageError`, a library `wpjax.errors.UserError` (bad data, a run
+    directory that does not match) or a `SystemExit` that carries a message printed as one
     line `prog: error: <message>` on stderr and exit status 2 (argparse's own status for a bad
     flag). Any other exception is a bug and keeps its traceback."""
     try:
         return fn()
-    except UsageError as e:
+    except (UsageError, UserError) as e:
         message = str(e)
     except SystemExit as e:
         if not isinstance(e.code, str):

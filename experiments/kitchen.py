@@ -54,7 +54,6 @@ from experiments.tables import Cell, Table
 from wpjax import data as wdata
 from wpjax import stats
 from wpjax.algos import bet, vqbet
-from wpjax.errors import UserError
 from wpjax.evaluate import make_rollout
 from wpjax.nn import MinGPTConfig, WaveletConfig
 from wpjax.train import TrainConfig, epochs_to_steps
@@ -1117,11 +1116,7 @@ def eval_command(argv: Sequence[str]) -> Path:
     args = p.parse_args(list(argv))
 
     def go() -> Path:
-        path = args.run / protocol.RUN_FILE
-        if not path.is_file():
-            raise cli.UsageError(f"--run {args.run}: not a table run directory (no "
-                                 f"{protocol.RUN_FILE}); pass the --out of a kitchen run")
-        doc = rundir.load_json(path)
+        doc = protocol.read_table_run(args.run, "kitchen")
         args.preset = doc["preset"]
         preset = PRESETS[args.preset]()
         n_envs = _n_envs(args, preset)
@@ -1142,12 +1137,8 @@ def eval_command(argv: Sequence[str]) -> Path:
         for table in tables_for(trained):
             spec = build_spec(table, preset, seeds=doc["seeds"], dataset=None, n_envs=n_envs,
                               eval_seed=args.eval_seed, steps=doc["steps"], demos=demos)
-            try:
-                res = protocol.evaluate_run(spec, args.run, out_dir=args.out,
-                                            bundle_dir=args.bundle, methods=table.methods)
-            except UserError as e:
-                raise cli.UsageError(str(e)) from None
-            out = res.out_dir
+            out = protocol.evaluate_run(spec, args.run, out_dir=args.out,
+                                        bundle_dir=args.bundle, methods=table.methods).out_dir
         return out
 
     return cli.user_errors_exit(p.prog, go)
@@ -1223,10 +1214,7 @@ def main(argv: list[str] | None = None) -> None:
                 lambda path: load_or_collect(
                     path, preset.n_demos, seed=args.data_seed, batch=preset.expert_batch))
             return
-        try:
-            run(args)
-        except UserError as e:  # a protocol or run-directory refusal: one line, the fix in it
-            raise cli.UsageError(str(e)) from None
+        run(args)
 
     cli.user_errors_exit(p.prog, go)
 

@@ -946,12 +946,20 @@ def check_bundle_dir(bundle: Path | None, preset: str) -> Path | None:
 # ----------------------------------------------------------------------------- the eval command
 
 
-def method_dirs(run_dir: Path) -> list[str]:
-    """Method keys of a table run directory, in training order (from table_run.json)."""
+def read_table_run(run_dir: Path, experiment: str = "") -> dict[str, Any]:
+    """The table_run.json of `run_dir` (an `eval` command's --run); a `ProtocolError` naming
+    the flag when the folder holds no table run of `experiment` (e.g. "kitchen")."""
     path = Path(run_dir) / RUN_FILE
     if not path.is_file():
-        raise ProtocolError(f"--run {run_dir}: not a table run directory (no {RUN_FILE})")
-    doc = json.loads(path.read_text())
+        what = f"{experiment} table run" if experiment else "table run"
+        raise ProtocolError(f"--run {run_dir}: not a table run directory (no {RUN_FILE}); "
+                            f"pass the --out of a {what}")
+    return json.loads(path.read_text())
+
+
+def method_dirs(run_dir: Path) -> list[str]:
+    """Method keys of a table run directory, in training order (from table_run.json)."""
+    doc = read_table_run(run_dir)
     return [m for m in doc.get("methods", []) if (Path(run_dir) / m / RUN_CONFIG).is_file()]
 
 

@@ -49,7 +49,6 @@ from experiments.tables import Cell, Table
 from wpjax import data as wdata
 from wpjax import viz
 from wpjax.algos import diffusion
-from wpjax.errors import UserError
 from wpjax.nn import DPWaveletConfig, TDiffConfig
 from wpjax.sampling import SamplingOptions
 from wpjax.train import TrainConfig
@@ -779,11 +778,7 @@ def eval_command(argv: Sequence[str]) -> Path:
     args = p.parse_args(list(argv))
 
     def go() -> Path:
-        path = args.run / protocol.RUN_FILE
-        if not path.is_file():
-            raise cli.UsageError(f"--run {args.run}: not a table run directory (no "
-                                 f"{protocol.RUN_FILE}); pass the --out of a table run")
-        doc = rundir.load_json(path)
+        doc = protocol.read_table_run(args.run, "Push-T")
         args.preset = doc["preset"]
         preset = preset_from_args(args)
         keys = protocol.method_dirs(args.run)
@@ -791,12 +786,8 @@ def eval_command(argv: Sequence[str]) -> Path:
                           dataset=None, n_envs=_n_envs(args, preset), eval_seed=args.eval_seed,
                           demos="dp" if doc["table_id"].endswith("-dp-demos") else "expert")
         spec = dataclasses.replace(spec, table_id=doc["table_id"])
-        try:
-            res = protocol.evaluate_run(spec, args.run, out_dir=args.out,
-                                        bundle_dir=args.bundle)
-        except UserError as e:
-            raise cli.UsageError(str(e)) from None
-        return res.out_dir
+        return protocol.evaluate_run(spec, args.run, out_dir=args.out,
+                                     bundle_dir=args.bundle).out_dir
 
     return cli.user_errors_exit(p.prog, go)
 
@@ -873,10 +864,7 @@ def main(argv: list[str] | None = None) -> None:
                                 lambda path: load_or_collect(path, n, seed=args.data_seed,
                                                              batch=preset.expert_batch))
             return
-        try:
-            run(args)
-        except UserError as e:  # a protocol or run-directory refusal: one line, the fix in it
-            raise cli.UsageError(str(e)) from None
+        run(args)
 
     cli.user_errors_exit(p.prog, go)
 
