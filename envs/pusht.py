@@ -16,7 +16,9 @@ Physics per physics step (100 Hz, 10 per control step), in pymunk's order:
      zeroes the block's velocity every step): the resulting block velocity is kept for step 2
      of the next physics step. So the block keeps no momentum: it moves only while pushed.
 Contacts are frictionless (``condim=1``), explicit pairs only: agent-block and block-walls.
-The agent passes through the walls, as in the original.
+The agent passes through the walls, as in the original, so it can press the block into a wall
+(less deep and less often than the original; `wall_penetration`, docs/pusht.md, "Physics
+bounds"); the wall pushes the block back once the agent leaves.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from wpjax import linalg as wlinalg
+from wpjax.evaluate import EvalSpec
 
 # ----------------------------------------------------------------------------- constants
 WINDOW = 512.0
@@ -269,6 +272,18 @@ def _keypoints(block_pose: jax.Array) -> jax.Array:
     return block_pose[:2] + jnp.asarray(KEYPOINTS_LOCAL) @ _rot(block_pose[2]).T
 
 
+def wall_penetration(block_pose: jax.Array) -> jax.Array:
+    """How far the block reaches into the walls: the largest distance of a T corner beyond the
+    walls' inner faces (x, y = 7 and 504), pixels, 0 inside; (3,) pose (x, y, angle) -> ().
+
+    Exact: the T is two boxes, so its deepest point beyond a straight wall face is a corner.
+    """
+    block_pose = _check_pose("block_pose", block_pose, 3)
+    corners = _box_corners(block_pose).reshape(-1, 2)
+    beyond = jnp.maximum(WALL_LO - corners, corners - WALL_HI)
+    return jnp.maximum(jnp.max(beyond), 0.0)
+
+
 def observation(state5: jax.Array) -> jax.Array:
     """The env's observation from the original's 5-d state (agent x, y, block x, y, angle):
     (5,) -> (20,) = 9 block keypoints (x, y), then the agent (x, y), pixels."""
@@ -346,6 +361,14 @@ class PushT(Env):
     @property
     def backend(self) -> str:
         return "mjx"
+
+    @property
+    def eval_spec(self) -> EvalSpec:
+        """What evaluation needs (`wpjax.evaluate`): episodes of `max_steps`, info "success"
+        (coverage > 0.95), the final max coverage, and DP's metrics: score = mean over
+        episodes of the max reward (clip(coverage / 0.95, 0, 1)), success rate."""
+        return EvalSpec(episode_length=self.max_steps, success_key="success",
+                        final_info_keys=("max_coverage",))
 
     def reset(self, rng: jax.Array) -> State:
         """Random start as the original (agent 50..449, block 100..399, angle N(0,1) 2pi - pi)."""
@@ -484,3 +507,35 @@ def original_seed_state(seed: int) -> np.ndarray:
         ],
         dtype=np.float32,
     )
+
+
+def draw(ax: Any, state: np.ndarray) -> None:
+    """Draw one frame on a matplotlib `ax` from a 5-d state (agent x, y, block x, y, angle),
+    e.g. a frame of `rollout(record_fn=lambda s: s.info["state"])`: the goal T in green, the
+    block T in grey, the agent disc in blue, in the original's pixel frame (+y down)."""
+    from matplotlib.patches import Circle, Polygon
+
+    state = np.asarray(state)
+    if state.shape != (5,):
+        raise ValueError(f"state must have shape (5,) = (agent x, y, block x, y, angle), got "
+                         f"{state.shape}")
+
+    def t_polys(pose):
+        x, y, a = pose
+        c, s = np.cos(a), np.sin(a)
+        rot = np.array([[c, -s], [s, c]])
+        polys = []
+        for cx, cy, hw, hh in T_BOXES:
+            corners = np.array([[cx - hw, cy - hh], [cx + hw, cy - hh],
+                                [cx + hw, cy + hh], [cx - hw, cy + hh]])
+            polys.append(corners @ rot.T + np.array([x, y]))
+        return polys
+
+    for poly in t_polys(GOAL_POSE):
+        ax.add_patch(Polygon(poly, closed=True, color="#8fd18f", alpha=0.6))
+    for poly in t_polys(state[2:5]):
+        ax.add_patch(Polygon(poly, closed=True, color="#6d7b8d"))
+    ax.add_patch(Circle(state[:2], AGENT_RADIUS, color="#4169e1"))
+    ax.set_xlim(0, WINDOW)
+    ax.set_ylim(WINDOW, 0)  # +y down, as the original's pixels
+    ax.set_aspect("equal")

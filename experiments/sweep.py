@@ -4,6 +4,8 @@
         --grid train.lr=3e-3,1e-2 --grid policy.alpha=0,1e-3 --separate policy.width=16,32
     python -m experiments.sweep --target pusht --data demos.npz --method diffusion \
         --grid train.lr=1e-4,3e-4 --seeds 3 --preset paper
+    python -m experiments.sweep --target kitchen --data kitchen_demos.npz --method bet \
+        --policy-preset quick_wavelet --grid train.lr=3e-4,1e-3 --steps 300
 
 `--grid NAME=v1,v2,...` axes are *shape-preserving* (learning rate, alpha, beta, temperature,
 dropout, ...): their cartesian product x seeds becomes one leading "sweep" axis that is vmapped
@@ -13,23 +15,45 @@ value cannot be traced (Python control flow on it, e.g. flax Dropout's `rate == 
 detected with `jax.eval_shape` before compiling and moved to the separate axes (with a note).
 
 Names are dotted paths into the configs: `train.<field>` -> `wpjax.train.TrainConfig`,
-`policy.<field>[.<subfield>]` -> the policy config (nested frozen dataclasses are replaced
-recursively), `eval.<field>` -> target-specific evaluation settings.
+`policy.<field>[.<subfield>]` -> the policy config of the target (nested frozen dataclasses
+are replaced recursively, e.g. `policy.sampling.denoising_steps` of a diffusion policy or
+`policy.trunk.n_layer`); `--help` lists the names. A name that no config has is a one-line
+error before anything runs.
 
 Scale-out: the sweep axis is sharded over a (sweep, env) mesh of all devices
 (`sharding.sweep_env_mesh`: sweep axis = gcd(n_points, n_devices), env axis the rest, so a
 small sweep still uses every device by splitting the parallel envs); the padded points
 (the sweep axis is padded to a multiple of the sweep-axis device count) are dropped.
 `--distributed` calls `jax.distributed.initialize` first (several hosts; needs the usual
-JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID or an auto-detected cluster).
+JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID or an auto-detected cluster);
+a sweep over several processes is refused for now: its checkpoints (`wpjax.checkpoint`)
+read every array on one host.
 
 Each point runs: `init_state` (wpjax.train.make_train) -> `--chunks` x `train_chunk(steps /
-chunks)` -> `wpjax.evaluate` rollout on `--n-envs` parallel envs with the trained (EMA) params.
-Outputs in the run directory: results.json/.csv (one row per point), sweep.md/.csv/.json (mean
-± std over seeds per configuration), sweep.png (score per configuration), run_info.json.
-Targets: `toy` (a 1-D reach env + scripted demos + a small MLP policy defined here, CPU
-seconds; exercises the real train engine and evaluator) and `pusht` (envs.pusht.PushT, a
-dataset in our .npz format or DP's zarr, and `wpjax.algos.make_policy(--method, ...)`).
+chunks)` -> `wpjax.evaluate` rollout on `--n-envs` parallel envs with the trained (EMA)
+params, scored by the env's own metrics (`env.eval_spec.metrics`). Outputs in the run
+directory: results.json/.csv (one row per point), sweep.md/.csv/.json (mean ± std over seeds
+per configuration), sweep.png (each metric per configuration; bars numbered, the key under
+them), run_info.json.
+Targets (`--target`):
+- `toy`: a 1-D reach env + scripted demos + a small MLP policy defined here (CPU seconds;
+  exercises the real train engine and evaluator); metrics score, success.
+- `pusht`: envs.pusht.PushT, demos in our .npz format or DP's zarr (`--data`), and
+  `wpjax.algos.make_policy(--method, ...)` (default diffusion); metrics score (mean max
+  coverage score), success.
+- `kitchen`: envs.kitchen.KitchenEnv, our kitchen demos (`--data`, from `python -m
+  experiments.kitchen collect`), a BeT-family `--method` (bet, the default, with the MinGPT or,
+  via `--policy-preset quick_wavelet` / `kitchen_wavelet`, the wavelet trunk; or vqbet);
+  metrics T1..T5 (P(at least N tasks)) and the task-order entropy in bits.
+
+Training runs through `wpjax.train.drive`, the driver of `wpjax.train.fit`: each program is
+a run directory `programs/<i>/` of fit's layout (config.json with the program's fingerprint,
+a verified checkpoint after every chunk, metrics.jsonl, curves.jsonl with the evaluation,
+run at the last step and recorded in its checkpoint), locked while it runs, as is the
+sweep's directory. `--resume` continues a sweep (finished programs give their recorded
+results; other settings are refused, naming what differs), `--restart` replaces it, and a
+directory that holds a sweep is refused otherwise. `--max-seconds` is fit's budget rule:
+checkpoint and stop before a chunk that would pass it.
 """
 
 from __future__ import annotations
@@ -37,6 +61,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import shutil
+import textwrap
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -46,7 +72,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import cli, plots, rundir
+from experiments.tables import Table
 from wpjax import sharding
 
 PyTree = Any
@@ -171,13 +198,19 @@ def _label(cfg: Mapping[str, Any]) -> str:
 class Problem:
     """Pure per-point pieces of one program (everything vmappable over the sweep axis).
 
-    init(hp, key) -> state; chunk(hp, state) -> (state, metrics of the chunk);
-    evaluate(hp, state, key) -> {name: scalar}. `hp` maps grid axis names to traced scalars.
+    init(hp, key) -> state; chunk(hp, state, n_steps) -> (state, metrics {name: (n_steps,)},
+    "loss" among them; `n_steps` is a Python int); evaluate(hp, state, key) -> {name: scalar}.
+    `hp` maps grid axis names to traced scalars. `train_parts`: what determines the training
+    besides the grid and the seeds, as fingerprint parts ("policy", "train", "dataset": see
+    `wpjax.fingerprint`); `eval_parts`: what determines the evaluation (env, n_envs, ...).
+    Both enter the program's fingerprint; a run directory needs `train_parts`.
     """
 
     init: Callable[[dict[str, jax.Array], jax.Array], PyTree]
-    chunk: Callable[[dict[str, jax.Array], PyTree], tuple[PyTree, PyTree]]
+    chunk: Callable[[dict[str, jax.Array], PyTree, int], tuple[PyTree, PyTree]]
     evaluate: Callable[[dict[str, jax.Array], PyTree, jax.Array], dict[str, jax.Array]]
+    train_parts: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    eval_parts: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def _engine_problem(
@@ -187,13 +220,16 @@ def _engine_problem(
     base: Mapping[str, Any],
     static: Mapping[str, Any],
     *,
-    steps_per_chunk: int,
     n_envs: int,
     max_steps: int | None,
     mesh: Any,
 ) -> Problem:
-    """Problem on the real engine: make_train(policy, train_cfg, dataset) + evaluate.rollout."""
+    """Problem on the real engine: make_train(policy, train_cfg, dataset) + evaluate.rollout,
+    scored by `env.eval_spec.metrics` (score and success for an env without a spec) and the
+    mean episode length."""
+    from wpjax import configs
     from wpjax import evaluate as wevaluate
+    from wpjax import fingerprint as wfingerprint
     from wpjax import train as wtrain
 
     def setup(hp):
@@ -205,23 +241,25 @@ def _engine_problem(
     def init(hp, key):
         return setup(hp)[1].init_state(key)
 
-    def chunk(hp, state):
-        _, trainer = setup(hp)
-        state, metrics = trainer.train_chunk(state, steps_per_chunk)
-        return state, {"loss": jnp.mean(metrics["loss"])}
+    def chunk(hp, state, n_steps):
+        return setup(hp)[1].train_chunk(state, n_steps)
 
     def evaluate(hp, state, key):
         policy, trainer = setup(hp)
         run = wevaluate.make_rollout(env, policy, n_envs=n_envs, max_steps=max_steps, mesh=mesh,
                                      env_axis="env")
         rec = run(trainer.eval_params(state), key)
-        return {
-            "score": jnp.mean(rec.max_reward),
-            "success": jnp.mean(rec.success.astype(jnp.float32)),
-            "length": jnp.mean(rec.length.astype(jnp.float32)),
-        }
+        spec = wevaluate.eval_spec(env)
+        metrics = (wevaluate.reward_metrics if spec is None else spec.metrics)(rec)
+        return {**metrics, "length": jnp.mean(rec.length.astype(jnp.float32))}
 
-    return Problem(init, chunk, evaluate)
+    fixed = apply_overrides(base, static)  # the configs before the grid's traced values
+    train_parts = {"policy": wfingerprint.policy_part(build_policy(fixed["policy"])),
+                   "train": configs.encode(fixed["train"], where="train"),
+                   "dataset": wfingerprint.dataset_digest(dataset)}
+    eval_parts = {"env": type(env).__name__, "n_envs": int(n_envs),
+                  "episode_length": None if max_steps is None else int(max_steps)}
+    return Problem(init, chunk, evaluate, train_parts=train_parts, eval_parts=eval_parts)
 
 
 # -- toy target: a 1-D reach env, scripted demos, a small MLP policy ------------------------
@@ -307,43 +345,89 @@ def toy_policy(cfg: ToyPolicyConfig) -> Any:
                   action_horizon=ha, window=to + ha - 1, use_ema=False, config=cfg)
 
 
-def build_target(args: argparse.Namespace, static: Mapping[str, Any], mesh: Any) -> Problem:
-    """Problem for one program of the chosen --target."""
+TARGETS = ("toy", "pusht", "kitchen")
+# --method choices and default per target (toy trains its own MLP policy: no --method)
+TARGET_METHODS = {"pusht": (("diffusion", "ibc", "bet", "vqbet"), "diffusion"),
+                  "kitchen": (("bet", "vqbet"), "bet")}
+# the metrics each target's evaluation reports (its env's eval_spec), in table order
+TARGET_METRICS = {"toy": ("score", "success"), "pusht": ("score", "success"),
+                  "kitchen": ("T1", "T2", "T3", "T4", "T5", "entropy_bits")}
+
+
+def _method(args: argparse.Namespace) -> str | None:
+    """The --method of a target that takes one (its default when not given)."""
+    if args.target not in TARGET_METHODS:
+        return None
+    return args.method or TARGET_METHODS[args.target][1]
+
+
+def base_configs(args: argparse.Namespace) -> dict[str, Any]:
+    """{'train': TrainConfig, 'policy': policy config} of --target before any sweep axis:
+    toy: its MLP policy; pusht / kitchen: the --method's `--policy-preset` (default its quick
+    preset for --preset quick, else the paper's: diffusion.pusht, bet.kitchen, ...)."""
+    import importlib
+
     from wpjax import train as wtrain
 
-    steps_per_chunk = max(1, args.steps // args.chunks)
     if args.target == "toy":
-        base = {"train": wtrain.TrainConfig(steps=args.steps, batch_size=32, lr=3e-3,
+        return {"train": wtrain.TrainConfig(steps=args.steps, batch_size=32, lr=3e-3,
                                             grad_clip=None),
                 "policy": ToyPolicyConfig()}
+    method, quick = _method(args), args.preset == "quick"
+    mod = importlib.import_module(f"wpjax.algos.{method}")
+    paper = {"pusht": "pusht", "kitchen": "kitchen"}[args.target]
+    preset = args.policy_preset or ("quick" if quick else paper)
+    if not callable(getattr(mod, preset, None)):
+        presets = sorted(n for n in ("quick", "quick_wavelet", "pusht", "pusht_wavelet", "paper",
+                                     "kitchen", "kitchen_wavelet") if hasattr(mod, n))
+        raise cli.UsageError(f"--policy-preset {preset}: wpjax.algos.{method} has no preset "
+                             f"{preset!r}; choose from {', '.join(presets)}")
+    if quick:
+        train_cfg = wtrain.TrainConfig.quick()
+    elif args.target == "pusht":
+        train_cfg = wtrain.TrainConfig.dp_pusht(steps=args.steps)
+    else:
+        train_cfg = wtrain.TrainConfig.bet_kitchen()
+    return {"train": dataclasses.replace(train_cfg, steps=args.steps),
+            "policy": getattr(mod, preset)()}
+
+
+def _load_demos(args: argparse.Namespace, obs_dim: int, action_dim: int) -> Any:
+    """--data (our .npz; for pusht also DP's .zarr), checked against the env's dimensions."""
+    from wpjax import data as wdata
+
+    path = str(args.data)
+    with cli.user_errors(f"--data {path}", f"pass {args.target} demos (docs/cli.md)"):
+        zarr = args.target == "pusht" and path.rstrip("/").endswith(".zarr")
+        dataset = wdata.load_zarr(path) if zarr else wdata.load_npz(path)
+    if dataset.obs.shape[1] != obs_dim or dataset.action.shape[1] != action_dim:
+        raise cli.UsageError(
+            f"--data {path}: --target {args.target} needs obs (N, {obs_dim}) and action "
+            f"(N, {action_dim}), got {dataset.obs.shape} and {dataset.action.shape}")
+    return dataset
+
+
+def build_target(args: argparse.Namespace, static: Mapping[str, Any], mesh: Any) -> Problem:
+    """Problem for one program of the chosen --target."""
+    base = base_configs(args)
+    kw = dict(n_envs=args.n_envs, max_steps=args.episode_length, mesh=mesh)
+    if args.target == "toy":
         return _engine_problem(toy_policy, toy_dataset(key=jax.random.PRNGKey(0)), ToyReach(),
-                               base, static, steps_per_chunk=steps_per_chunk,
-                               n_envs=args.n_envs, max_steps=args.eval_steps, mesh=mesh)
+                               base, static, **kw)
+    from wpjax import algos
+
+    method = _method(args)
     if args.target == "pusht":
-        import importlib
-
         from envs import pusht
-        from wpjax import algos
-        from wpjax import data as wdata
 
-        if args.data is None:
-            raise SystemExit("--target pusht needs --data (our .npz demos or DP's .zarr)")
-        path = str(args.data)
-        is_zarr = path.rstrip("/").endswith(".zarr")
-        dataset = wdata.load_zarr(path) if is_zarr else wdata.load_npz(path)
-        mod = importlib.import_module(f"wpjax.algos.{args.method}")
-        preset = args.policy_preset or ("quick" if args.preset == "quick" else "pusht")
-        if not hasattr(mod, preset):
-            raise SystemExit(f"wpjax.algos.{args.method} has no preset {preset!r}")
-        policy_cfg = getattr(mod, preset)()
-        train_cfg = (wtrain.TrainConfig.quick() if args.preset == "quick"
-                     else wtrain.TrainConfig.dp_pusht(steps=args.steps))
-        train_cfg = dataclasses.replace(train_cfg, steps=args.steps)
-        base = {"train": train_cfg, "policy": policy_cfg}
-        return _engine_problem(lambda c: algos.make_policy(args.method, c), dataset,
-                               pusht.PushT(), base, static, steps_per_chunk=steps_per_chunk,
-                               n_envs=args.n_envs, max_steps=args.eval_steps, mesh=mesh)
-    raise SystemExit(f"unknown --target {args.target!r}")
+        env, dims = pusht.PushT(), (20, 2)
+    else:
+        from envs import kitchen
+
+        env = kitchen.KitchenEnv(kitchen.KitchenConfig())
+        dims = (env.observation_size, env.action_size)
+    return _engine_problem(lambda c: algos.make_policy(method, c), _load_demos(args, *dims),
+                           env, base, static, **kw)
 
 
 # ----------------------------------------------------------------------------- runner
@@ -359,7 +443,7 @@ def traceable_axes(problem: Problem, hp: Mapping[str, np.ndarray]) -> tuple[list
         def f(x, concrete=concrete, name=name):
             h = {**concrete, name: x}
             s = problem.init(h, key)
-            s, _ = problem.chunk(h, s)
+            s, _ = problem.chunk(h, s, 1)
             return problem.evaluate(h, s, key)
 
         try:
@@ -371,12 +455,50 @@ def traceable_axes(problem: Problem, hp: Mapping[str, np.ndarray]) -> tuple[list
     return ok, bad
 
 
-def _manager(ckpt_dir: Path):
-    import orbax.checkpoint as ocp
+PROGRAMS_DIR = "programs"
+SWEEP_OUTPUTS = (PROGRAMS_DIR, "sweep.md", "sweep.csv", "sweep.json", "results.json",
+                 "results.csv", "sweep.png", "run_info.json")
+"""What a sweep writes in its run directory (besides its lock): removed by `--restart`."""
 
-    return ocp.CheckpointManager(
-        ckpt_dir.resolve(), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
-    )
+
+def _hp_values(values: np.ndarray) -> list[float]:
+    """Per-point values of a grid axis as they enter the program (float32), each written as
+    the shortest decimal that names it (0.003, not 0.003000000026)."""
+    return [float(str(np.float32(v))) for v in np.asarray(values, np.float32)]
+
+
+def _key_data(key: jax.Array) -> list[int]:
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return np.asarray(key).astype(np.int64).ravel().tolist()
+
+
+def program_fingerprint(
+    problem: Problem,
+    hp: Mapping[str, np.ndarray],
+    seeds: np.ndarray,
+    *,
+    steps_per_chunk: int,
+    chunks: int,
+    padded_points: int,
+    eval_key: jax.Array,
+    extra: Mapping[str, Any] | None = None,
+) -> Any:
+    """`wpjax.fingerprint.Fingerprint` of one program: `problem.train_parts` (policy, train,
+    dataset), the seed of every point and, under "sweep", the per-point grid values, the
+    chunking, the padded point count (a multiple of the sweep-axis devices: the checkpointed
+    states hold the padding), the evaluation (`problem.eval_parts` and its key) and `extra`
+    (what `run_sweep` adds: the target, the separate axes, this program's static values)."""
+    from wpjax.fingerprint import Fingerprint
+
+    sweep_part = {"hp": {k: _hp_values(v) for k, v in hp.items()},
+                  "steps_per_chunk": int(steps_per_chunk), "chunks": int(chunks),
+                  "padded_points": int(padded_points),
+                  "evaluation": {**problem.eval_parts, "key": _key_data(eval_key)},
+                  **dict(extra or {})}
+    return Fingerprint.create({**problem.train_parts,
+                               "seeds": [int(s) for s in np.asarray(seeds)],
+                               "sweep": sweep_part})
 
 
 def run_program(
@@ -385,19 +507,32 @@ def run_program(
     seeds: np.ndarray,
     *,
     mesh: Any,
+    steps_per_chunk: int,
     chunks: int,
     eval_key: jax.Array,
     progress: bool = True,
-    ckpt_dir: Path | None = None,
+    run_dir: str | Path | None = None,
     resume: bool = False,
-    deadline: float | None = None,
+    max_seconds: float | None = None,
+    started: float | None = None,
+    extra: Mapping[str, Any] | None = None,
+    name: str = "sweep",
 ) -> tuple[dict[str, np.ndarray] | None, dict[str, float]]:
     """All points of one program -> ({metric: (n_points,)}, timings); padded, sharded, unpadded.
 
-    With `ckpt_dir`, the (sharded) train states are saved with orbax after every chunk and,
-    with `resume`, restored from the latest save. Past `deadline` (time.time()) the program
-    stops after the current chunk and returns (None, timings): rerun with --resume.
+    hp: {axis name: (n_points,)}, seeds: (n_points,). The points train through
+    `wpjax.train.drive` as the members of one `Job` (`chunks` chunks of `steps_per_chunk`
+    steps, each one `sharding.sweep_map` program over the padded, sharded sweep axis) and are
+    evaluated at the last step, as its `evaluate_fn`. With `run_dir` that is a `fit`-style run
+    directory (`wpjax.runs`): locked, fingerprinted (`program_fingerprint`), a verified
+    checkpoint per chunk with the metric and evaluation rows; `resume` continues it only when
+    the fingerprint matches (else `wpjax.errors.FingerprintMismatch`), and a finished one gives
+    its recorded results without training or evaluating again. `max_seconds` (counted from
+    `started`, a `time.monotonic()`; default now) stops it, checkpointed, before a chunk that
+    would pass it: then (None, timings), and a call with `resume` goes on.
     """
+    from wpjax import train as wtrain
+
     n = int(seeds.shape[0])
     axis_size = mesh.shape["sweep"] if mesh is not None else 1
     tree = {"hp": {k: jnp.asarray(v) for k, v in hp.items()},
@@ -405,68 +540,133 @@ def run_program(
     tree, _ = sharding.pad_leading(tree, axis_size)
     if mesh is not None:
         tree = sharding.shard_leading(tree, mesh, "sweep")
+    padded = sharding.padded_size(n, axis_size)
+    steps = chunks * steps_per_chunk
     timings: dict[str, float] = {}
 
     def init_fn(x):
         return problem.init(x["hp"], x["key"])
 
-    def chunk_fn(x):
-        return problem.chunk(x[0]["hp"], x[1])
-
     def eval_fn(x, k):
         return problem.evaluate(x[0]["hp"], x[1], k)
 
-    t0 = time.time()
-    states = sharding.sweep_map(init_fn, tree, mesh=mesh)
-    jax.block_until_ready(states)
-    timings["init_s"] = time.time() - t0
-    losses: list[list[float]] = []
-    mgr = _manager(ckpt_dir) if ckpt_dir is not None else None
-    done = 0
-    if mgr is not None and resume and mgr.latest_step() is not None:
-        import orbax.checkpoint as ocp
+    chunk_fns: dict[int, Callable] = {}  # one function object per chunk length: compiled once
 
-        step = mgr.latest_step()
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, states)
-        got = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
-        states, done = got["state"], int(got["meta"]["chunks_done"])
-        losses = [list(v) for v in got["meta"]["losses"]]
-    t0 = time.time()
-    for i in common.progress(range(done, chunks), desc="sweep chunks", enabled=progress,
-                             initial=done, total=chunks):
-        states, m = sharding.sweep_map(chunk_fn, (tree, states), mesh=mesh)
-        losses.append([float(x) for x in np.asarray(sharding.to_host(m["loss"]))])
-        if mgr is not None:
-            import orbax.checkpoint as ocp
+    def chunk_fn(n_steps: int) -> Callable:
+        if n_steps not in chunk_fns:
+            chunk_fns[n_steps] = lambda x: problem.chunk(x[0]["hp"], x[1], n_steps)
+        return chunk_fns[n_steps]
 
-            mgr.save(i + 1, args=ocp.args.Composite(
-                state=ocp.args.StandardSave(states),
-                meta=ocp.args.JsonSave({"chunks_done": i + 1, "losses": losses})), force=True)
-            mgr.wait_until_finished()
-        if deadline is not None and time.time() > deadline and i + 1 < chunks:
-            timings["train_s"] = time.time() - t0
-            return None, timings
-    jax.block_until_ready(states)
-    timings["train_s"] = time.time() - t0
-    t0 = time.time()
-    ev = sharding.sweep_map(eval_fn, (tree, states), eval_key, mesh=mesh)
-    ev = sharding.to_host(ev)
-    timings["eval_s"] = time.time() - t0
-    out = {k: np.asarray(v)[:n] for k, v in ev.items()}
-    out["loss"] = np.asarray(losses[-1])[:n]
-    out["loss_first_chunk"] = np.asarray(losses[0])[:n]
+    def init():
+        t0 = time.time()
+        states = sharding.sweep_map(init_fn, tree, mesh=mesh)
+        jax.block_until_ready(states)
+        timings["init_s"] = time.time() - t0
+        return states
+
+    def train(states, n_steps):
+        t0 = time.time()
+        states, metrics = sharding.sweep_map(chunk_fn(n_steps), (tree, states), mesh=mesh)
+        metrics = sharding.to_host(metrics)
+        timings["train_s"] = timings.get("train_s", 0.0) + time.time() - t0
+        return states, metrics
+
+    def evaluate(step, states):
+        return sharding.to_host(sharding.sweep_map(eval_fn, (tree, states), eval_key, mesh=mesh))
+
+    program = wtrain.Program(init=init, train=train, eval_params=lambda states: states,
+                             abstract=lambda: sharding.sweep_shapes(init_fn, tree, mesh=mesh))
+    fp = program_fingerprint(problem, hp, seeds, steps_per_chunk=steps_per_chunk,
+                             chunks=chunks, padded_points=padded, eval_key=eval_key, extra=extra)
+    job = wtrain.Job(name=name, fingerprint=fp, members=tuple(range(padded)),
+                     start=lambda: program, steps=steps, log_every=steps_per_chunk,
+                     ckpt_every=steps_per_chunk, keep_last=2, keep_best=0, best_key=None)
+    res = wtrain.drive(job, run_dir, resume=resume, progress=progress, max_seconds=max_seconds,
+                       started=started, evaluate_every=steps, evaluate_fn=evaluate,
+                       tensorboard=False, wandb=False)
+    if res.first_chunk_seconds is not None:
+        timings["first_chunk_s"] = res.first_chunk_seconds
+    if not res.finished:
+        return None, timings
+    final = res.curves[-1]  # the evaluation at the last step (recorded, when restored)
+    timings["eval_s"] = final["eval_seconds"]
+    out = {k: np.asarray(v)[:n] for k, v in final.items()
+           if k not in ("step", "time", "eval_seconds")}
+    out["loss"] = np.asarray(res.metrics[-1]["loss_per_seed"])[:n]
+    out["loss_first_chunk"] = np.asarray(res.metrics[0]["loss_per_seed"])[:n]
     return out, timings
 
 
-def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = None,
-              deadline: float | None = None) -> dict[str, Any]:
+def _claim_run_dir(run_dir: Path, *, resume: bool, restart: bool) -> None:
+    """With the sweep's lock held: `restart` clears `SWEEP_OUTPUTS`; a directory that holds a
+    sweep is otherwise continued only with `resume`."""
+    held = [name for name in SWEEP_OUTPUTS if (run_dir / name).exists()]
+    if not held:
+        return
+    if restart:
+        for name in held:
+            p = run_dir / name
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+        return
+    if not resume:
+        raise cli.UsageError(f"--out {run_dir} holds a sweep ({', '.join(held)}): --resume "
+                         "continues it, --restart replaces it, or choose another --out")
+
+
+def _run_dir_error(e: Exception, run_dir: Path, label: str) -> cli.UsageError:
+    """A run-directory error of one program as the command line's one-line error."""
+    from wpjax.errors import FingerprintMismatch
+
+    if isinstance(e, FingerprintMismatch) and e.differences:
+        shown = "; ".join(str(d) for d in e.differences[:3])
+        more = f" (and {len(e.differences) - 3} more)" if len(e.differences) > 3 else ""
+        return cli.UsageError(f"--out {run_dir}: its program {label} was run with other "
+                              f"settings: {shown}{more}; choose another --out, or --restart "
+                              "to replace it")
+    return cli.UsageError(f"--out {run_dir}: {' '.join(str(e).split())}")
+
+
+def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = None, *,
+              started: float | None = None) -> dict[str, Any]:
     """Run every program of `spec`; rows (one per point), timings, mesh, `complete` flag.
 
-    Each program's finished results are kept in `run_dir/programs/<i>/result.json`; with
-    `args.resume` finished programs are skipped and an unfinished one resumes from its
-    checkpoint.
+    With `run_dir` (locked while this runs: `wpjax.runlock`), each program trains in
+    `run_dir/programs/<i>/` through `run_program` (a `wpjax.train.drive` run directory). A
+    `run_dir` that holds a sweep is continued with `args.resume` (finished programs give their
+    recorded results, an unfinished one resumes from its last checkpoint; other settings are
+    refused, naming what differs) or replaced with `args.restart`; otherwise refused.
+    `args.max_seconds` is the budget of the whole sweep, counted from `started` (a
+    `time.monotonic()`; default now).
     """
+    from wpjax.errors import RunDirError
+    from wpjax.runlock import RunLock
+
+    started = time.monotonic() if started is None else started
+    if run_dir is not None and jax.process_count() > 1:
+        raise cli.UsageError(f"--distributed over {jax.process_count()} processes: a sweep's "
+                         "checkpoints read every array on one host (wpjax.checkpoint), which "
+                         "arrays spread over several hosts are not; run it on one host")
+    lock = None
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        lock = RunLock(run_dir)
+        try:
+            lock.acquire()
+        except RunDirError as e:
+            raise _run_dir_error(e, run_dir, "") from None
+    try:
+        if run_dir is not None:
+            _claim_run_dir(run_dir, resume=args.resume, restart=args.restart)
+        return _run_programs(args, spec, run_dir, started)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_programs(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None,
+                  started: float) -> dict[str, Any]:
+    from wpjax.errors import RunDirError
+
     hp, seeds, cfgs = spec.points()
     mesh = sharding.sweep_env_mesh(len(seeds))
     if args.n_envs % mesh.shape["env"]:
@@ -490,110 +690,228 @@ def run_sweep(args: argparse.Namespace, spec: SweepSpec, run_dir: Path | None = 
     rows, timings = [], []
     complete = True
     eval_key = jax.random.PRNGKey(args.eval_seed)
+    steps_per_chunk = max(1, args.steps // args.chunks)
+    separate = {a.name: list(a.values) for a in spec.separate}
     for p_i, static in enumerate(programs):
-        pdir = None if run_dir is None else Path(run_dir) / "programs" / str(p_i)
-        done_file = None if pdir is None else pdir / "result.json"
-        if done_file is not None and args.resume and done_file.exists():
-            saved = common.load_json(done_file)
-            rows += saved["rows"]
-            timings.append(saved["timings"])
-            continue
+        label = f"{p_i} ({_label(static)})"
+        pdir = None if run_dir is None else run_dir / PROGRAMS_DIR / str(p_i)
         problem = build_target(args, static, mesh)
         t0 = time.time()
-        res, tm = run_program(problem, hp, seeds, mesh=mesh, chunks=args.chunks,
-                              eval_key=eval_key, progress=not args.no_progress,
-                              ckpt_dir=None if pdir is None else pdir / "ckpt",
-                              resume=args.resume, deadline=deadline)
+        try:
+            res, tm = run_program(
+                problem, hp, seeds, mesh=mesh, steps_per_chunk=steps_per_chunk,
+                chunks=args.chunks, eval_key=eval_key, progress=not args.no_progress,
+                run_dir=pdir, resume=args.resume, max_seconds=args.max_seconds,
+                started=started, name=f"sweep {_label(static)}",
+                extra={"target": args.target, "separate": separate, "program": dict(static)})
+        except RunDirError as e:
+            raise _run_dir_error(e, run_dir, label) from None
         tm["program_s"] = time.time() - t0
         tm = {"static": static, **tm}
         timings.append(tm)
         if res is None:
             complete = False
             break
-        prow = [{**static, **cfgs[i], "seed": int(seeds[i]),
-                 **{k: float(v[i]) for k, v in res.items()}} for i in range(len(seeds))]
-        rows += prow
-        if done_file is not None:
-            common.save_json(done_file, {"rows": prow, "timings": tm})
+        rows += [{**static, **cfgs[i], "seed": int(seeds[i]),
+                  **{k: float(v[i]) for k, v in res.items()}} for i in range(len(seeds))]
     return {"rows": rows, "timings": timings, "mesh": dict(mesh.shape), "moved_to_separate": moved,
             "spec": spec, "complete": complete}
 
 
 def sweep_table(rows: Sequence[Mapping[str, Any]], spec: SweepSpec,
-                metrics: Sequence[str] = ("score", "success", "loss")) -> common.Table:
-    """Mean ± std over seeds per configuration."""
+                metrics: Sequence[str] = ("score", "success", "loss")) -> Table:
+    """Mean ± std over seeds per configuration of each of `metrics`."""
     names = [a.name for a in spec.separate + spec.grid]
     groups: dict[tuple, list[Mapping[str, Any]]] = {}
     for r in rows:
         groups.setdefault(tuple(r.get(n) for n in names), []).append(r)
-    t = common.Table(f"Sweep ({len(spec.seeds)} seeds per configuration)", list(metrics),
-                     row_header="Configuration", digits=4,
-                     note="mean ± sample std (ddof=1) over seeds; score = mean max reward per "
-                          "episode, success = success rate.")
+    t = Table(f"Sweep ({len(spec.seeds)} seeds per configuration)", list(metrics),
+              row_header="Configuration", digits=4,
+              note="mean ± sample std (ddof=1) over seeds; score = mean max reward per "
+                   "episode, success = success rate; T1..T5 = P(at least N tasks), "
+                   "entropy_bits = task-order entropy (kitchen); loss = the last chunk's "
+                   "training loss.")
     for key, rs in groups.items():
         t.add(_label(dict(zip(names, key))), {m: [r[m] for r in rs] for m in metrics})
     return t
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    """CLI entry point (see module docstring)."""
-    ap = argparse.ArgumentParser(
-        prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
-        parents=[common.parent_parser(default_n_envs=64)],
+def grid_names(args: argparse.Namespace) -> str:
+    """'train.<field> (...), policy.<field> (...)': the sweepable names of --target."""
+    base = base_configs(args)
+    return "; ".join(f"{group}.<field> with field one of "
+                     f"{', '.join(f.name for f in dataclasses.fields(cfg))}"
+                     for group, cfg in sorted(base.items(), reverse=True))
+
+
+def check_axes(args: argparse.Namespace) -> None:
+    """Every --grid / --separate axis names a field of --target's configs and its values make
+    valid configs (each value tried alone); otherwise a one-line `cli.UsageError`."""
+    base = base_configs(args)
+    for flag, axes in (("--grid", args.grid), ("--separate", args.separate)):
+        for axis in axes:
+            text = f"{flag} {axis.name}={','.join(map(str, axis.values))}"
+            for value in axis.values:
+                try:
+                    apply_overrides(base, {axis.name: value})
+                except (ValueError, TypeError) as e:
+                    raise cli.UsageError(f"{text}: {e}; sweepable names: {grid_names(args)} "
+                                         "(nested fields with dots, e.g. "
+                                         "policy.trunk.n_layer)") from e
+
+
+def _axis_arg(text: str) -> Axis:
+    try:
+        return parse_axis(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+EXAMPLES = """examples:
+  python -m experiments.sweep --target toy --seeds 3 --grid train.lr=3e-3,1e-2 \\
+      --grid policy.alpha=0,1e-3 --separate policy.width=16,32
+  python -m experiments.sweep --target pusht --data runs/pusht/demos/expert-24-seed0.npz \\
+      --seeds 1 --grid train.lr=1e-4,3e-4 --steps 20 --chunks 1 --n-envs 4 --episode-length 40
+  python -m experiments.sweep --target pusht --data demos.npz --preset paper \\
+      --separate policy.sampling.denoising_steps=10,100 --grid policy.alpha=0.05,0.1
+  python -m experiments.sweep --target kitchen --data kitchen_demos.npz --method bet \\
+      --policy-preset quick_wavelet --grid train.lr=3e-4,1e-3 --steps 300 --n-envs 64
+
+sweepable names (--grid / --separate NAME=v1,v2):
+{names}
+"""
+
+
+def parser() -> argparse.ArgumentParser:
+    """CLI flags (shared ones from experiments.cli; `--methods` is not one: a sweep trains
+    one --method)."""
+    from wpjax.algos import diffusion
+    from wpjax.train import TrainConfig
+
+    def names(cfg: Any) -> str:
+        return ", ".join(f.name for f in dataclasses.fields(cfg))
+
+    text = (f"train.<field>: a field of wpjax.train.TrainConfig ({names(TrainConfig)}); "
+            "policy.<field>: a field of the target's policy config, nested ones with dots; "
+            f"toy: {names(ToyPolicyConfig)}; pusht / kitchen: the --method's config (e.g. "
+            f"diffusion: {names(diffusion.DiffusionConfig)}; its sampling options as "
+            "policy.sampling.<field>).")
+    epilog = EXAMPLES.format(names=textwrap.fill(text, width=94, initial_indent="  ",
+                                                 subsequent_indent="  "))
+    ap = cli.ArgumentParser(
+        prog="python -m experiments.sweep", description=__doc__,
+        parents=[cli.parent_parser(default_n_envs=64, with_methods=False)],
+        epilog=epilog + "\n" + cli.EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--target", choices=("toy", "pusht"), default="toy")
-    ap.add_argument("--grid", action="append", default=[], type=parse_axis,
-                    help="shape-preserving axis NAME=v1,v2 (vmapped); repeatable")
-    ap.add_argument("--separate", action="append", default=[], type=parse_axis,
+    ap.add_argument("--target", choices=TARGETS, default="toy",
+                    help="what is trained and evaluated: toy (a 1-D reach env, CPU seconds), "
+                         "pusht (envs.pusht with --data demos), kitchen (envs.kitchen with "
+                         "--data demos, BeT-family methods); default toy")
+    ap.add_argument("--grid", action="append", default=[], type=_axis_arg, metavar="NAME=V,..",
+                    help="shape-preserving axis NAME=v1,v2 (vmapped in one program); "
+                         "repeatable; names below")
+    ap.add_argument("--separate", action="append", default=[], type=_axis_arg,
+                    metavar="NAME=V,..",
                     help="shape-changing axis NAME=v1,v2 (one program each); repeatable")
-    ap.add_argument("--steps", type=int, default=300, help="training steps per point")
-    ap.add_argument("--chunks", type=int, default=3, help="train_chunk calls (progress steps)")
-    ap.add_argument("--method", default="diffusion", help="pusht: wpjax.algos module")
+    ap.add_argument("--steps", type=cli.positive_int, default=300,
+                    help="training steps per point (default 300)")
+    ap.add_argument("--chunks", type=cli.positive_int, default=3,
+                    help="train_chunk calls per program, each a progress step and a "
+                         "checkpoint (default 3)")
+    ap.add_argument("--method", default=None,
+                    choices=sorted({m for ms, _ in TARGET_METHODS.values() for m in ms}),
+                    help="pusht and kitchen: the wpjax.algos module to train (pusht: any, "
+                         "default diffusion; kitchen: bet or vqbet, default bet)")
     ap.add_argument("--policy-preset", default=None,
-                    help="pusht: preset function of the algos module (default quick / pusht; "
-                         "pusht_wavelet for DP-Wavelet)")
-    ap.add_argument("--data", default=None, help="pusht: demos (.npz ours or DP .zarr)")
-    ap.add_argument("--eval-seed", type=int, default=1234)
-    ap.add_argument("--eval-steps", type=int, default=None,
-                    help="episode length of the evaluation rollouts (default: the env's)")
-    ap.add_argument("--max-seconds", type=float, default=None,
-                    help="stop (checkpointed) after the chunk that passes this wall budget")
-    ap.add_argument("--distributed", action="store_true", help="jax.distributed.initialize first")
-    ap.add_argument("--no-progress", action="store_true")
+                    help="pusht and kitchen: the preset function of the --method's module "
+                         "(default: quick for --preset quick, else pusht / kitchen; e.g. "
+                         "pusht_wavelet for DP-Wavelet, quick_wavelet / kitchen_wavelet for "
+                         "Wavelet-BeT)")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="pusht and kitchen (required): demos, our .npz (`python -m "
+                         "experiments.pusht|kitchen collect`) or, for pusht, DP's .zarr")
+    ap.add_argument("--eval-seed", type=cli.nonneg_int, default=1234,
+                    help="seed of the evaluation's env resets and policy sampling, the same "
+                         "for every point (default 1234)")
+    ap.add_argument("--episode-length", type=cli.positive_int, default=None,
+                    dest="episode_length",
+                    help="control steps of each evaluation rollout (default: the env's episode "
+                         "length)")
+    ap.add_argument("--max-seconds", type=cli.nonneg_float, default=None,
+                    help="wall-clock budget of the whole sweep in seconds: checkpoint and stop "
+                         "before a chunk that would pass it (with 30 s to spare; 0: before the "
+                         "first); continue with --resume --out DIR")
+    ap.add_argument("--restart", action="store_true",
+                    help="replace the sweep in --out (its programs' checkpoints and tables) "
+                         "and start afresh")
+    ap.add_argument("--distributed", action="store_true",
+                    help="call jax.distributed.initialize first (several hosts)")
+    ap.add_argument("--no-progress", action="store_true",
+                    help="no progress bar over the training chunks (WPJAX_NO_TQDM=1 does the "
+                         "same everywhere)")
+    cli.retired_flags(ap, {"--eval-steps": "now --episode-length",
+                           "--methods": "a sweep trains one method: --method"})
+    return ap
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Flags that only some targets take, and the sweep axes; a `cli.UsageError` otherwise."""
+    if args.target == "toy":
+        given = [f for f, v in (("--method", args.method), ("--policy-preset",
+                 args.policy_preset), ("--data", args.data)) if v is not None]
+        if given:
+            raise cli.UsageError(f"{', '.join(given)}: --target toy trains its own MLP "
+                                 "policy on its own demos; use --target pusht or kitchen")
+    else:
+        methods, _ = TARGET_METHODS[args.target]
+        if args.method is not None and args.method not in methods:
+            raise cli.UsageError(f"--method {args.method}: --target {args.target} takes one of "
+                                 f"{', '.join(methods)}")
+        if args.data is None:
+            raise cli.UsageError(f"--target {args.target} needs --data (demos: `python -m "
+                                 f"experiments.{args.target} collect --data FILE.npz`)")
+    check_axes(args)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """CLI entry point (see module docstring); a user error is one line and exit status 2."""
+    ap = parser()
     args = ap.parse_args(argv)
+    return cli.user_errors_exit(ap.prog, lambda: _main(args))
+
+
+def _main(args: argparse.Namespace) -> dict[str, Any]:
+    check_args(args)
     if args.distributed:
         sharding.init_distributed()
-    common.check_seeds(args.seeds)
-    if args.n_envs is None or args.n_envs < 1:
-        raise SystemExit("--n-envs must be >= 1")
-    t_start = time.time()
+    t_start, started = time.time(), time.monotonic()
     spec = SweepSpec(tuple(range(args.seeds)), tuple(args.grid), tuple(args.separate))
-    run_dir = common.make_run_dir("sweep", f"{args.target}-{args.preset}", out=args.out,
+    run_dir = rundir.make_run_dir("sweep", f"{args.target}-{args.preset}", out=args.out,
                                   resume=args.resume)
-    deadline = None if args.max_seconds is None else t_start + args.max_seconds
-    out = run_sweep(args, spec, run_dir, deadline)
+    out = run_sweep(args, spec, run_dir, started=started)
     spec = out["spec"]
     if not out["complete"]:
         print(f"stopped at the --max-seconds budget; continue with: python -m experiments.sweep "
               f"... --resume --out {run_dir}")
-        common.finish(run_dir, t0=t_start)
+        rundir.finish(run_dir, t0=t_start)
         return {"run_dir": run_dir, "table": None, **out}
-    table = sweep_table(out["rows"], spec)
+    metrics = TARGET_METRICS[args.target]
+    table = sweep_table(out["rows"], spec, metrics=(*metrics, "loss"))
     table.save(run_dir, "sweep")
-    common.save_json(run_dir / "results.json", {k: v for k, v in out.items() if k != "spec"})
-    common.save_csv(run_dir / "results.csv", out["rows"])
-    labels = [r[0] for r in table.rows]
-    means = [r[1]["score"].mean for r in table.rows]
-    stds = [r[1]["score"].std for r in table.rows]
-    common.plot_sweep(labels, means, stds, run_dir / "sweep.png", ylabel="score",
-                      title=f"{args.target}: score per configuration")
-    info = common.run_info(t_start, mesh=out["mesh"], n_points=len(out["rows"]),
+    rundir.save_json(run_dir / "results.json", {k: v for k, v in out.items() if k != "spec"})
+    rundir.save_csv(run_dir / "results.csv", out["rows"])
+    series = {m: ([r[1][m].mean for r in table.rows], [r[1][m].std for r in table.rows])
+              for m in metrics}
+    plots.plot_sweep([r[0] for r in table.rows], series, run_dir / "sweep.png",
+                     title=f"{args.target}: mean ± std over {len(spec.seeds)} seeds per "
+                           "configuration")
+    info = rundir.run_info(t_start, mesh=out["mesh"], n_points=len(out["rows"]),
                            timings=out["timings"])
-    common.save_json(run_dir / "run_info.json", info)
+    rundir.save_json(run_dir / "run_info.json", info)
     print(table.to_markdown())
     print(f"mesh {out['mesh']} on {info['devices']}; "
           + "; ".join(f"{_label(t['static'])}: {t['program_s']:.1f} s" for t in out["timings"]))
-    common.finish(run_dir, t0=t_start)
+    rundir.finish(run_dir, t0=t_start)
     return {"run_dir": run_dir, "table": table, **out}
 
 
