@@ -1,38 +1,39 @@
 """experiments.bench.quick_search: the grid, the curve recorder (same numbers as a separate
-evaluation, exact across a stop and --resume), the summary's verdicts and the cost sums."""
+evaluation, exact across a stop and a resume), the summary's verdicts, the cost sums and the
+CLI's one-line refusals."""
 
 import dataclasses
-import json
 import math
 
 import jax
 import numpy as np
 import pytest
 
-from experiments import pusht
+from experiments import cli, pusht
 from experiments.bench import quick_search as qs
 from wpjax import data as wdata
 from wpjax.algos import diffusion
-from wpjax.train import fit
+from wpjax.train import load
 
-TINY = qs.Candidate(
-    qs.candidate("tiny", n_demos=2, n_emb=8, n_layer=1, n_head=1, horizon=8, n_action_steps=4,
-                 steps=4, batch_size=8, lr=1e-3, warmup=1, n_eval_envs=3, n_protocol=2,
-                 expert_batch=2, log_every=2),
-    "seconds-scale preset of the tests")
+TINY = qs.GRID[qs.SMOKE]
 
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
-    """Demo files of Push-T shapes (obs 20, action 2) where load_or_collect looks for them."""
+    """Demo files of Push-T shapes (obs 20, action 2) where load_demos looks for them."""
     d = tmp_path_factory.mktemp("demos")
     rng = np.random.default_rng(0)
     n = 60
     ds = wdata.EpisodeDataset.create(rng.uniform(0, 512, (n, 20)).astype(np.float32),
                                      rng.uniform(0, 512, (n, 2)).astype(np.float32),
                                      np.array([30, 60], np.int64))
-    wdata.save_npz(qs.demo_path(d, 2, 0), ds)
+    wdata.save_npz(qs.demo_path(2, 0, d), ds)
     return d
+
+
+def test_demo_path_is_experiments_pusht_file(tmp_path):
+    assert qs.demo_path(50, 3) == pusht.default_data_path(50, 3)
+    assert qs.demo_path(50, 3, tmp_path) == tmp_path / pusht.default_data_path(50, 3).name
 
 
 def test_grid_candidates_train_both_methods_alike():
@@ -48,14 +49,25 @@ def test_grid_candidates_train_both_methods_alike():
             assert getattr(t.trunk, field) == getattr(w.trunk, field), (name, field)
         assert t.trunk.horizon == t.horizon
         assert t.n_obs_steps - 1 + t.n_action_steps <= t.horizon
-        assert qs.curve_steps(p.train.steps, 5, p.train.log_every)[-1] == p.train.steps
+        assert p.expert_batch == pusht.quick().expert_batch, name  # one demo file per n_demos
+        points = 2 if name == qs.SMOKE else 5
+        assert qs.curve_steps(p.train.steps, points, p.train.log_every)[-1] == p.train.steps
         assert qs.describe(p)["steps"] == p.train.steps
+    # beside the cheap ones, candidates of DP's Push-T setting that could learn it
+    dp_like = [n for n, c in qs.GRID.items()
+               if (t := c.preset.policy_config("dp_t")).horizon == 16 and t.n_action_steps == 8
+               and 64 <= t.trunk.n_emb <= 256 and 4 <= t.trunk.n_layer <= 8
+               and 2000 <= c.preset.train.steps <= 6000]
+    assert len(dp_like) >= 3, dp_like
+    assert qs.SMOKE not in [c.name for c in qs.select(None)]
 
 
 def test_curve_steps_are_chunk_multiples_ending_at_the_last_step():
     assert qs.curve_steps(3000, 5, 100) == [600, 1200, 1800, 2400, 3000]
-    assert qs.curve_steps(1000, 3, 100) == [300, 700, 1000]
+    assert qs.curve_every(1000, 3, 100) == 400
+    assert qs.curve_steps(1000, 3, 100) == [400, 800, 1000]
     assert qs.curve_steps(400, 4, 100) == [100, 200, 300, 400]
+    assert qs.curve_steps(4, 2, 2) == [2, 4]
     with pytest.raises(ValueError, match="--points"):
         qs.curve_steps(400, 5, 100)
     with pytest.raises(ValueError, match="multiple of log_every"):
@@ -64,8 +76,9 @@ def test_curve_steps_are_chunk_multiples_ending_at_the_last_step():
 
 def test_only_selects_in_grid_order_and_names_the_flag():
     assert [c.name for c in qs.select(["w96-lv1", "quick"])] == ["quick", "w96-lv1"]
-    assert len(qs.select(None)) == len(qs.GRID)
-    with pytest.raises(SystemExit, match="--only: unknown"):
+    assert len(qs.select(None)) == len(qs.GRID) - 1
+    assert [c.name for c in qs.select([qs.SMOKE])] == [qs.SMOKE]
+    with pytest.raises(cli.UsageError, match="--only: unknown"):
         qs.select(["nope"])
     with pytest.raises(SystemExit):
         qs.parser().parse_args(["--train", "--methods", "dp_x"])
@@ -73,64 +86,73 @@ def test_only_selects_in_grid_order_and_names_the_flag():
         qs.parser().parse_args(["--cost", "--train"])
 
 
-class _Budget(qs.Budget):
-    """Unlimited for the first `calls` questions, then none left (a deterministic stop)."""
-
-    def __init__(self, calls: float):
-        super().__init__(None)
-        self.calls = calls
-
-    def remaining(self) -> float:
-        self.calls -= 1
-        return math.inf if self.calls >= 0 else 0.0
+def test_user_errors_are_one_line_before_any_work(capsys, tmp_path):
+    for argv, words in ((["--train", "--only", "nope"], "--only: unknown"),
+                        (["--train", "--only", qs.SMOKE, "--points", "3"], "--points 3")):
+        with pytest.raises(SystemExit) as e:
+            qs.main([*argv, "--out", str(tmp_path / "o"), "--train-dir", str(tmp_path / "t")])
+        assert e.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "t").exists()
 
 
 def test_curve_matches_a_separate_evaluation_across_a_stop_and_resume(tmp_path, data_dir):
-    kw = dict(out=tmp_path / "search", data_dir=data_dir, seeds=[0, 1], n_points=2,
-              eval_reserve_s=1.0, methods=("dp_t",))
-    # one training segment and its evaluation (3 budget questions), then no time left
-    rec = qs.train_candidate(TINY, budget=_Budget(3), resume=False, **kw)
+    out, train_dir = tmp_path / "search", tmp_path / "train"
+    kw = dict(out=out, train_dir=train_dir, seeds=[0, 1], n_points=2, n_envs=None)
+    ds = qs.load_demos(TINY.preset, 0, data_dir)
+    run = dict(out=out, train_dir=train_dir, dataset=ds, eval_reserve_s=1.0, log=lambda s: None)
+    rec = qs.open_record(TINY, resume=False, **kw)
+    # no time left: the method does not start
+    assert not qs.train_method(TINY, "dp_t", rec, budget=qs.Budget(0.0), **run)
+    assert not (train_dir / TINY.name / "dp_t").exists()
+    # the first chunk and its point, then a stop (checkpointed)
+    assert not qs.train_method(TINY, "dp_t", rec, budget=qs.Budget(None), stop_at=2, **run)
     pts = rec["methods"]["dp_t"]["points"]
-    assert [p["step"] for p in pts] == [2] and not rec["finished"]
-    assert (tmp_path / "search" / "tiny" / "dp_t" / "ckpt").is_dir()
-    with pytest.raises(SystemExit, match="other settings"):
-        qs.train_candidate(TINY, budget=_Budget(math.inf), resume=True,
-                           **{**kw, "seeds": [0, 2]})
-    rec = qs.train_candidate(TINY, budget=_Budget(math.inf), resume=True, **kw)
-    pts = rec["methods"]["dp_t"]["points"]
-    assert [p["step"] for p in pts] == [2, 4] and rec["finished"]
+    assert [p["step"] for p in pts] == [2] and rec["methods"]["dp_t"]["step"] == 2
+    assert (train_dir / TINY.name / "dp_t" / "ckpt").is_dir()
+    with pytest.raises(cli.UsageError, match="other settings"):
+        qs.open_record(TINY, resume=True, **{**kw, "seeds": [0, 2]})
+    rec = qs.open_record(TINY, resume=True, **kw)  # from curve.json
+    assert qs.train_method(TINY, "dp_t", rec, budget=qs.Budget(None), **run)
+    m = rec["methods"]["dp_t"]
+    pts = m["points"]
+    assert [p["step"] for p in pts] == [2, 4] and m["finished"] and len(m["calls"]) == 2
     assert all(len(p["score"]) == 2 and len(p["protocol_success"]) == 2 for p in pts)
     assert pts[1]["loss"] is not None and math.isfinite(pts[1]["loss"])
 
-    # the same 4 steps in one uninterrupted fit, evaluated separately with the same key
+    # the last checkpoint's params, evaluated separately with the same key (fit's own tests
+    # check that a resumed run's params equal an uninterrupted one's)
     preset = TINY.preset
-    cfg = preset.policy_config("dp_t")
-    ds = qs.load_demos(data_dir, preset, 0)
-    fr = fit(diffusion.make_policy(cfg), preset.train, ds, seeds=[0, 1],
-             run_dir=tmp_path / "ref", progress=False)
-    ref = pusht.evaluate_method(qs.shared_env(), qs.eval_policy(cfg, preset),
-                                fr.trainer.eval_params(fr.states), preset,
-                                n_envs=preset.n_eval_envs, key=jax.random.PRNGKey(0))
-    for k in ("score", "success", "protocol_score", "protocol_success"):
+    loaded = load(train_dir / TINY.name / "dp_t")
+    assert loaded.step == 4
+    ref = pusht.evaluate_method(
+        qs.shared_env(), diffusion.make_policy(pusht.eval_config(loaded.policy.config, preset)),
+        loaded.params, preset, n_envs=preset.n_eval_envs, key=jax.random.PRNGKey(0))
+    for k in qs.CURVE_KEYS:
         np.testing.assert_allclose(pts[1][k], ref[k], rtol=0, atol=1e-6, err_msg=k)
 
-    on_disk = json.loads((tmp_path / "search" / "tiny" / "curve.json").read_text())
-    assert on_disk["methods"]["dp_t"]["points"] == pts
-    assert (tmp_path / "search" / "tiny" / "curves.png").read_bytes()[:4] == b"\x89PNG"
-    rows = qs.write_summary(tmp_path / "search")
+    on_disk = (out / TINY.name / "curve.json")
+    assert qs.rundir.load_json(on_disk)["methods"]["dp_t"]["points"] == pts
+    assert (out / TINY.name / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    rows = qs.write_summary(out)
     assert [r["steps"] for r in rows] == ["4/4"]
-    assert "| tiny | DP-Transformer | 4/4 |" in (tmp_path / "search" / "search.md").read_text()
+    assert "| tiny | DP-Transformer | 4/4 |" in (out / "search.md").read_text()
+    # a fresh (not resumed) record removes the candidate's old curve and training run
+    qs.open_record(TINY, resume=False, **kw)
+    assert not (train_dir / TINY.name).exists()
+    assert qs.rundir.load_json(on_disk)["methods"] == {}
 
 
 def _record(name, curves):
-    """A curve record as train_candidate writes it; curves: method -> (points, seeds) scores."""
+    """A curve record as train_method writes it; curves: method -> (points, seeds) scores."""
     methods = {}
     for method, scores in curves.items():
         pts = [{"step": 100 * (i + 1), "score": list(s), "success": [0.0] * len(s),
                 "protocol_score": list(s), "protocol_success": [0.0] * len(s), "eval_s": 2.0,
                 "loss": 0.1} for i, s in enumerate(scores)]
-        methods[method] = {"points": pts, "train_s": 10.0, "finished": True}
-    return {"name": name, "preset": qs.describe(TINY.preset), "methods": methods}
+        methods[method] = {"points": pts, "wall_s": 10.0, "finished": True, "calls": []}
+    return {"name": name, "preset": qs.describe(TINY.preset), "n_envs": 3, "methods": methods}
 
 
 def test_summary_rise_and_rising_verdict_hand_computed(tmp_path):
@@ -143,19 +165,28 @@ def test_summary_rise_and_rising_verdict_hand_computed(tmp_path):
     assert t["curve (score)"] == "0.25 0.45"
     assert w["rise"] == "+0.175" and w["rising"] == "no"
     for name in ("a", "b"):
-        qs.save_json(tmp_path / name / "curve.json", {**rec, "name": name})
+        qs.rundir.save_json(tmp_path / name / "curve.json", {**rec, "name": name})
     rows = qs.write_summary(tmp_path)
     assert [r["candidate"] for r in rows] == ["a", "a", "b", "b"]
     assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
-    summary = json.loads((tmp_path / "search.json").read_text())
+    summary = qs.rundir.load_json(tmp_path / "search.json")
     assert [c["name"] for c in summary["candidates"]] == ["a", "b"]
+
+
+def test_step_ms_is_the_median_chunk_gap(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    # chunks of 100 steps at 2 s, one gap holding an evaluation, one a shorter last chunk
+    times = [(100, 10.0), (200, 12.0), (300, 24.0), (400, 26.0), (500, 28.0), (550, 29.5)]
+    path.write_text("".join(f'{{"step": {s}, "time": {t}, "loss": 1.0}}\n' for s, t in times))
+    assert qs.step_ms(path, 100) == pytest.approx(20.0)
+    assert math.isnan(qs.step_ms(tmp_path / "missing.jsonl", 100))
 
 
 @pytest.mark.slow
 def test_cost_parts_are_measured_and_sum_to_the_estimate(data_dir):
     six = dataclasses.replace(TINY, preset=dataclasses.replace(
         TINY.preset, name="six", train=dataclasses.replace(TINY.preset.train, steps=6)))
-    ds = qs.load_demos(data_dir, six.preset, 0)
+    ds = qs.load_demos(six.preset, 0, data_dir)
     rows = qs.measure_cost([six], {"six": ds}, seeds=2, repeats=2, eval_repeats=1,
                            methods=("dp_t",))["six"]
     r = rows["dp_t"]
@@ -187,7 +218,8 @@ def test_cost_estimate_scales_with_the_baseline():
     assert table[0]["README s"] == pytest.approx(600.0)
 
 
-def test_list_prints_every_candidate(capsys):
+def test_list_prints_every_candidate_but_the_smoke_one(capsys):
     qs.main(["--list"])
     out = capsys.readouterr().out
-    assert all(name in out for name in qs.GRID)
+    assert all(name in out for name in qs.GRID if name != qs.SMOKE)
+    assert f"\n{qs.SMOKE} " not in out

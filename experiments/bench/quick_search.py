@@ -2,14 +2,19 @@
 
     python -m experiments.bench.quick_search --list                      # the grid
     python -m experiments.bench.quick_search --cost                      # every candidate's cost
-    python -m experiments.bench.quick_search --cost --only h16-w64 quick
-    python -m experiments.bench.quick_search --train --only h16-w64 --out runs/quick_search
-    python -m experiments.bench.quick_search --train --max-seconds 520 --resume --out DIR
-    python -m experiments.bench.quick_search --end-to-end --only h16-w64
+    python -m experiments.bench.quick_search --cost --only w64-lv1 quick
+    python -m experiments.bench.quick_search --train --only h16-w64-L4-4k --out runs/qs
+    python -m experiments.bench.quick_search --train --max-seconds 400 --resume --out DIR
+    python -m experiments.bench.quick_search --end-to-end --only w64-lv1
 
 Each candidate is an `experiments.pusht.PushTPreset` (trunks, horizon, demos, steps, batch,
 learning-rate schedule, evaluation envs) for both methods, DP-T and DP-Wavelet, trained for
-the same steps on the same demos; `quick` is `experiments.pusht.quick()` itself, the baseline.
+the same steps on the same demos; `quick` is `experiments.pusht.quick()` itself, the baseline;
+`tiny` is a seconds-scale smoke candidate (for checking a command's flags), left out unless
+`--only` names it. The grid holds cheap candidates of the quick trunks' horizon 8 beside
+candidates of Diffusion Policy's horizon 16 (8 action steps), 64 to 256 wide, 4 to 8 layers,
+4000 to 6000 steps: the first answer what fits the CPU budget, the second whether anything
+of a size near it learns Push-T at all (`--train` on a GPU answers that quickly).
 
 `--cost` measures, in one process, what the README command (`python -m experiments.pusht`)
 spends on each candidate and on `quick` beside it: the expert collection (in a fresh child
@@ -22,24 +27,26 @@ them into the command's time, takes its ratio to `quick`'s, and scales `--baseli
 `--budget-seconds`. The sum leaves out the report (tables, plots, GIFs); `--end-to-end` times
 the whole command for a candidate instead, demo collection included.
 
-`--train` trains both methods with `wpjax.train.fit` and evaluates the EMA params with
-`experiments.pusht.evaluate_method` (the same random + protocol starts at every point) at
-`--points` evenly spaced steps: a learning curve, per seed. It writes `<out>/<name>/curve.json`
-after every point, `<out>/<name>/curves.png`, and for every candidate found in `--out`
-`<out>/search.json`, `<out>/search.md` and `<out>/curves.png`. `--max-seconds` stops before
-the budget (a checkpoint, the points so far); `--resume` goes on from there.
+`--train` trains each method with one `wpjax.train.fit` call per candidate (one compiled
+train program) whose `evaluate_fn` rolls the EMA params out every steps / `--points` steps
+and at the last step, in one compiled rollout program per candidate and method (the numbers
+of `experiments.pusht.evaluate_method` with the same key: `--n-envs` random starts from
+`--eval-seed`, then the protocol's starts): a learning curve, per seed. All candidates' DP-T
+run before any DP-Wavelet, so a stop by `--max-seconds` leaves DP-T's curves of every
+candidate. It writes `<out>/<name>/curve.json` after every method, `<out>/<name>/curves.png`,
+and for every candidate found in `--out` `<out>/search.json`, `<out>/search.md` and
+`<out>/curves.png`; the training runs (checkpoints: large) live in `--train-dir`, so `--out`
+holds only small files. `--max-seconds` stops before the budget (a checkpoint, the points so
+far); `--resume` goes on from there.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime as _dt
 import functools
 import json
 import math
-import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -53,17 +60,21 @@ import jax
 import numpy as np
 
 from envs import pusht as P
-from experiments import pusht
-from experiments.pusht import METHOD_NAMES, PushTPreset, evaluate_method, load_or_collect
+from experiments import cli, pusht, rundir
+from experiments.bench.harness import compile_train_chunks, timed
+from experiments.protocol import Precompiled, enable_compilation_cache
+from experiments.pusht import METHOD_NAMES, PushTPreset
 from wpjax import data as wdata
 from wpjax.algos import diffusion
-from wpjax.algos.base import param_count
 from wpjax.nn import DPWaveletConfig, TDiffConfig
+from wpjax.sampling import SamplingOptions
 from wpjax.train import TrainConfig, fit, make_train
+from wpjax.trees import param_count
 
 REPO = Path(__file__).resolve().parents[2]
 METHODS = tuple(METHOD_NAMES)  # ("dp_t", "dp_wavelet")
 LOG_EVERY = 100  # steps per compiled train chunk (as experiments.pusht.quick)
+CURVE_KEYS = ("score", "success", "protocol_score", "protocol_success")
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -87,12 +98,15 @@ def candidate(
     n_action_steps: int, steps: int, batch_size: int, lr: float, warmup: int,
     n_levels: int | None = None, weight_decay: float = 1e-3, n_eval_envs: int = 64,
     n_protocol: int = 50, expert_batch: int = 8, log_every: int = LOG_EVERY,
+    sampling: SamplingOptions | None = None,
 ) -> PushTPreset:
     """A quick-style preset: DP-T and DP-Wavelet of one size (`n_emb` wide, `n_layer` layers;
     DP-Wavelet has `n_levels` lifting levels, by default the official floor(n_layer / 2) + 1;
     each level runs two decoder layers, its splitter and its fuser), 2 observation steps,
-    AdamW with linear warmup then cosine decay to 0, DP's EMA, DDIM-10 on `n_eval_envs`
-    random + `n_protocol` protocol starts per seed; `log_every` steps per compiled chunk."""
+    AdamW with linear warmup then cosine decay to 0, DP's EMA; evaluation with `sampling`
+    (None: DDIM-10) on `n_eval_envs` random + `n_protocol` protocol starts per seed;
+    `log_every` steps per compiled chunk; demos collected in batches of `expert_batch` (the
+    demos depend on it, and their file name does not: every candidate uses quick's 8)."""
     trunk = dict(horizon=horizon, n_obs_steps=2, n_layer=n_layer, n_head=n_head, n_emb=n_emb)
     horizons = dict(horizon=horizon, n_obs_steps=2, n_action_steps=n_action_steps)
     base = diffusion.pusht()
@@ -105,34 +119,57 @@ def candidate(
         ckpt_every=steps, val_fraction=0.0)
     return PushTPreset(name=name, n_demos=n_demos,
                        policies=(("dp_t", dp_t), ("dp_wavelet", dp_w)), train=train,
-                       n_eval_envs=n_eval_envs, n_protocol=n_protocol, eval_sampler="ddim",
-                       eval_steps=10, expert_batch=expert_batch, n_record=2)
+                       n_eval_envs=n_eval_envs, n_protocol=n_protocol,
+                       eval_sampling=sampling or SamplingOptions(sampler="ddim",
+                                                                 denoising_steps=10),
+                       expert_batch=expert_batch, n_record=2)
+
+
+SMOKE = "tiny"  # the smoke candidate: in GRID, outside the default selection
 
 
 def _grid() -> dict[str, Candidate]:
     # The cost of a candidate on the 2-core CPU is, in order: its evaluations, DP-Wavelet's
     # train steps, the compiles, the demo collection (each batch of 8 demos), DP-T's steps.
-    # Horizon 16 makes DP-Wavelet's step 3.6x slower than at 8 (`--cost`), so the grid keeps
-    # horizon 8 with 4 action steps, 32 random + 50 protocol starts, and one lifting level.
-    base = dict(n_layer=2, n_head=4, horizon=8, n_action_steps=4, batch_size=64, lr=1e-3,
-                warmup=100, n_eval_envs=32)
+    # Horizon 16 makes DP-Wavelet's CPU step several times slower than at 8 (`--cost`), so
+    # the cheap candidates keep horizon 8 with 4 action steps, 32 random + 50 protocol
+    # starts and one lifting level. The horizon-16 ones are DP's Push-T setting at sizes
+    # between the quick trunks (32 wide, 2 layers: they do not learn Push-T) and the paper's
+    # (256 wide, 8 layers: score 0.86 at 15k steps with 200 demos); all use 50 demos, so one
+    # collection serves them.
+    cheap = dict(n_layer=2, n_head=4, horizon=8, n_action_steps=4, batch_size=64, lr=1e-3,
+                 warmup=100, n_eval_envs=32)
+    dp = dict(n_demos=50, horizon=16, n_action_steps=8, n_head=4, n_eval_envs=32)
     cands = [
         Candidate(pusht.quick(), "the README's preset today (baseline)"),
-        Candidate(candidate("w64-lv1", n_demos=50, n_emb=64, n_levels=1, steps=1500, **base),
+        Candidate(candidate("w64-lv1", n_demos=50, n_emb=64, n_levels=1, steps=1500, **cheap),
                   "twice quick's width, one lifting level (DP-Wavelet runs 2 decoder layers, "
                   "as DP-T), 50 demos, 1500 steps"),
-        Candidate(candidate("w64-lv1-d24", n_demos=24, n_emb=64, n_levels=1, steps=1500,
-                            **base),
-                  "w64-lv1 on quick's 24 demos (a shorter collection)"),
-        Candidate(candidate("w64-lv1-3k", n_demos=50, n_emb=64, n_levels=1, steps=3000, **base),
-                  "w64-lv1 with twice the steps: what steps buy (over the CPU budget)"),
-        Candidate(candidate("w96-lv1", n_demos=50, n_emb=96, n_levels=1, steps=1000, **base),
+        Candidate(candidate("w96-lv1", n_demos=50, n_emb=96, n_levels=1, steps=1000, **cheap),
                   "width over steps: 96 wide, 1000 steps"),
-        Candidate(candidate("w128-L4-6k", n_demos=100, n_emb=128, n_layer=4, n_head=4,
-                            horizon=16, n_action_steps=8, steps=6000, batch_size=128,
-                            lr=5e-4, warmup=300),
-                  "a reference far over the CPU budget: does a mid-size DP-T learn Push-T "
-                  "in 6k steps? (DP's horizon, 4 layers, DP-Wavelet 3 levels)"),
+        Candidate(candidate("h8-w128-L4-4k", n_demos=50, n_emb=128, n_layer=4, n_head=4,
+                            horizon=8, n_action_steps=4, steps=4000, batch_size=128, lr=5e-4,
+                            warmup=300, n_eval_envs=32),
+                  "h16-w128-L4-4k at quick's horizon 8 (4 action steps): is DP's horizon "
+                  "needed? (DP-Wavelet's CPU step is much cheaper at 8)"),
+        Candidate(candidate("h16-w64-L4-4k", n_emb=64, n_layer=4, steps=4000, batch_size=128,
+                            lr=1e-3, warmup=200, **dp),
+                  "DP's horizon, 64 wide, 4 layers (DP-Wavelet 3 levels), 4000 steps: the "
+                  "cheapest of DP's setting"),
+        Candidate(candidate("h16-w128-L4-4k", n_emb=128, n_layer=4, steps=4000, batch_size=128,
+                            lr=5e-4, warmup=300, **dp),
+                  "DP's horizon, 128 wide, 4 layers, 4000 steps: does a mid-size DP-T learn "
+                  "Push-T from 50 demos?"),
+        Candidate(candidate("h16-w256-L8-6k", n_emb=256, n_layer=8, steps=6000, batch_size=256,
+                            lr=3e-4, warmup=500, **dp),
+                  "the paper's trunks (256 wide, 8 layers, DP-Wavelet 5 levels) for 6000 "
+                  "steps on 50 demos: what the size buys (far over the CPU budget)"),
+        Candidate(candidate(SMOKE, n_demos=2, n_emb=8, n_layer=1, n_head=1, horizon=8,
+                            n_action_steps=4, steps=4, batch_size=8, lr=1e-3, warmup=1,
+                            n_eval_envs=3, n_protocol=2, log_every=2,
+                            sampling=SamplingOptions(sampler="ddim", denoising_steps=2)),
+                  "seconds-scale smoke candidate (checks a command's flags; not a preset "
+                  "candidate)"),
     ]
     return {c.name: c for c in cands}
 
@@ -141,47 +178,33 @@ GRID: dict[str, Candidate] = _grid()
 
 
 def select(names: Sequence[str] | None, grid: Mapping[str, Candidate] = GRID) -> list[Candidate]:
-    """The candidates named by `--only` (all of `grid` when None or empty), in `grid` order."""
+    """The candidates named by `--only`, in `grid` order; all but the smoke one when None or
+    empty."""
     if not names:
-        return list(grid.values())
+        return [c for n, c in grid.items() if n != SMOKE]
     unknown = [n for n in names if n not in grid]
     if unknown:
-        raise SystemExit(f"--only: unknown candidates {unknown}; choose from {list(grid)}")
+        raise cli.UsageError(f"--only: unknown candidates {unknown}; choose from {list(grid)}")
     return [grid[n] for n in grid if n in names]
 
 
-def curve_steps(steps: int, n_points: int, log_every: int) -> list[int]:
-    """`n_points` evaluation steps spread evenly over `steps` (the last is `steps`), each a
-    multiple of `log_every` (the chunk `fit` runs), so each stop costs no extra compile."""
+def curve_every(steps: int, n_points: int, log_every: int) -> int:
+    """Steps between two points of a curve: the smallest multiple of `log_every` (the chunk
+    `fit` runs, so no stop costs another compile) that gives at most `n_points` points."""
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
     chunks = steps // log_every
     if steps % log_every or chunks < n_points:
         raise ValueError(f"steps={steps} must be a multiple of log_every={log_every} with at "
                          f"least n_points={n_points} chunks; pass fewer --points")
-    return sorted({log_every * round(chunks * (i + 1) / n_points) for i in range(n_points)})
+    return log_every * math.ceil(chunks / n_points)
 
 
-def eval_policy(cfg: diffusion.DiffusionConfig, preset: PushTPreset):
-    """The policy `experiments.pusht` evaluates for `cfg`: the preset's sampler, steps, dtype
-    and (for trunks that have one) GELU form. One object per distinct config in a process, so
-    that `wpjax.evaluate`'s compiled rollout (cached per env and policy object) is reused by
-    every evaluation of it."""
-    gelu = preset.eval_gelu if hasattr(cfg.trunk, "gelu") else None
-    return _policy(dataclasses.replace(
-        cfg, sampler=preset.eval_sampler, num_inference_steps=preset.eval_steps,
-        inference_dtype=preset.eval_dtype, inference_gelu=gelu))
-
-
-@functools.cache
-def _policy(cfg: diffusion.DiffusionConfig):
-    return diffusion.make_policy(cfg)
-
-
-@functools.cache
-def shared_env() -> P.PushT:
-    """The Push-T env of this process's learning curves (one, so its programs compile once)."""
-    return P.PushT()
+def curve_steps(steps: int, n_points: int, log_every: int) -> list[int]:
+    """The steps `fit` evaluates at with `evaluate_every=curve_every(...)`: every multiple of
+    it below `steps`, then `steps`."""
+    every = curve_every(steps, n_points, log_every)
+    return [*range(every, steps, every), steps]
 
 
 def describe(preset: PushTPreset) -> dict[str, Any]:
@@ -192,71 +215,80 @@ def describe(preset: PushTPreset) -> dict[str, Any]:
             "n_head": cfg.trunk.n_head,
             "wavelet_levels": preset.policy_config("dp_wavelet").trunk.levels,
             "horizon": cfg.horizon,
-            "n_action_steps": cfg.n_action_steps, "steps": t.steps, "batch_size": t.batch_size,
+            "n_action_steps": cfg.n_action_steps, "steps": t.steps, "log_every": t.log_every,
+            "batch_size": t.batch_size,
             "lr": t.lr, "warmup": t.warmup, "cosine": t.cosine, "weight_decay": t.weight_decay,
             "ema": t.ema, "n_eval_envs": preset.n_eval_envs, "n_protocol": preset.n_protocol,
-            "sampler": f"{preset.eval_sampler}-{preset.eval_steps}",
-            "expert_batch": preset.expert_batch}
+            "sampler": preset.eval_sampling.label(), "expert_batch": preset.expert_batch}
 
 
-# ----------------------------------------------------------------------------- files
+# ----------------------------------------------------------------------------- demos, evaluation
 
 
-def demo_path(data_dir: Path, n_demos: int, data_seed: int) -> Path:
-    """Where `experiments.pusht` keeps `n_demos` expert demos of `data_seed` under `data_dir`."""
-    return Path(data_dir) / f"expert-{n_demos}-seed{data_seed}.npz"
+def demo_path(n_demos: int, data_seed: int, data_dir: Path | None = None) -> Path:
+    """The demo file of `n_demos` expert demos of `data_seed`: `experiments.pusht`'s
+    (`default_data_path`), or the same file name under `data_dir`."""
+    path = pusht.default_data_path(n_demos, data_seed)
+    return path if data_dir is None else Path(data_dir) / path.name
 
 
-def load_demos(data_dir: Path, preset: PushTPreset, data_seed: int) -> wdata.EpisodeDataset:
+def load_demos(preset: PushTPreset, data_seed: int, data_dir: Path | None = None
+               ) -> wdata.EpisodeDataset:
     """The preset's demos (collected with its expert batch when missing)."""
-    return load_or_collect(demo_path(data_dir, preset.n_demos, data_seed), preset.n_demos,
-                           seed=data_seed, batch=preset.expert_batch)
+    return pusht.load_or_collect(demo_path(preset.n_demos, data_seed, data_dir), preset.n_demos,
+                                 seed=data_seed, batch=preset.expert_batch)
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, np.ndarray | np.generic) or hasattr(x, "__array__"):
-        return _jsonable(np.asarray(x).tolist())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+@functools.cache
+def shared_env() -> P.PushT:
+    """The Push-T env of this process's evaluations (one, so its programs compile once)."""
+    return P.PushT()
 
 
-def save_json(path: Path, obj: Any) -> Path:
-    """Write `obj` as indented JSON (atomically: a kill never leaves half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(obj), indent=1) + "\n")
-    os.replace(tmp, path)
-    return path
+@dataclasses.dataclass(frozen=True, eq=False)
+class CurveEval:
+    """One candidate's and method's evaluation, one compiled rollout program for every call:
+    `__call__(params)` (seed-stacked eval params) -> {'score', 'success', 'protocol_score',
+    'protocol_success': (n_seeds,)}, the numbers of `experiments.pusht.evaluate_method`
+    with `n_envs` and `key`."""
+
+    program: pusht.RolloutProgram
+    n_envs: int
+    policy_key: jax.Array
+
+    def __call__(self, params: Any) -> dict[str, np.ndarray]:
+        m = pusht.metrics_of(self.program(params, self.policy_key), self.n_envs)
+        return {k: m[k] for k in CURVE_KEYS}
+
+    def precompile(self, params_like: Any) -> Precompiled:
+        """Compile the program in a background thread for params shaped as `params_like`."""
+        return self.program.precompile(params_like, self.policy_key)
 
 
-def run_info() -> dict[str, Any]:
-    """Commit, device, host and UTC date of this process (for the JSON files)."""
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, check=True,
-                                capture_output=True, text=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                    cwd=REPO, capture_output=True, text=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = "unknown", False
-    dev = jax.devices()[0]
-    return {"commit": commit + ("+dirty" if dirty else ""), "backend": jax.default_backend(),
-            "device": getattr(dev, "device_kind", str(dev)), "cpus": os.cpu_count(),
-            "host": platform.node(),
-            "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")}
+@functools.cache
+def curve_eval(preset: PushTPreset, method: str, *, n_envs: int, n_seeds: int,
+               eval_seed: int = 0, env: P.PushT | None = None) -> CurveEval:
+    """`CurveEval` of `method` sampling as the preset evaluates (`pusht.eval_config`), on
+    `n_envs` random starts from `split(PRNGKey(eval_seed))[0]` and the preset's protocol
+    starts, the policy's noise from its `[1]` (as `evaluate_method` with that key), in `env`
+    (default `shared_env()`). One per distinct argument set in a process (cached), so a
+    resumed method in the same process reuses the compiled program."""
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    k_starts, k_policy = jax.random.split(jax.random.PRNGKey(eval_seed))
+    policy = diffusion.make_policy(pusht.eval_config(preset.policy_config(method), preset))
+    starts = pusht.eval_starts(n_envs, preset.n_protocol, key=k_starts)
+    prog = pusht.rollout_program(env if env is not None else shared_env(), policy, starts,
+                                 n_seeds=n_seeds)
+    return CurveEval(program=prog, n_envs=n_envs, policy_key=k_policy)
 
 
 def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
     """A Markdown table of `rows` (dicts) in `columns`; floats with 3 significant decimals."""
     def fmt(v: Any) -> str:
         if isinstance(v, float):
+            if not math.isfinite(v):
+                return ""
             return f"{v:.3g}" if abs(v) < 1e-2 or abs(v) >= 1e4 else f"{v:.3f}".rstrip("0")
         return "" if v is None else str(v)
 
@@ -268,66 +300,61 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) ->
 # ----------------------------------------------------------------------------- --cost
 
 
-def collect_seconds(n_demos: int, expert_batch: int, data_seed: int, data_dir: Path) -> float:
+def collect_seconds(n_demos: int, expert_batch: int, data_seed: int,
+                    data_dir: Path | None = None) -> float:
     """Wall time of a fresh Python process that imports experiments.pusht and collects
     `n_demos` expert demos (what the README command spends before training). The demos land
-    in `data_dir` when it lacks them, so training reuses them."""
-    target = demo_path(data_dir, n_demos, data_seed)
+    at `demo_path` when it lacks them, so training reuses them."""
+    target = demo_path(n_demos, data_seed, data_dir)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / target.name
         code = ("import sys; from pathlib import Path; from experiments.pusht import "
                 "load_or_collect; load_or_collect(Path(sys.argv[1]), int(sys.argv[2]), "
                 "seed=int(sys.argv[3]), batch=int(sys.argv[4]), progress=False)")
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", code, str(path), str(n_demos), str(data_seed),
-                        str(expert_batch)], cwd=REPO, check=True)
-        seconds = time.perf_counter() - t0
+        _, seconds = timed(lambda: subprocess.run(
+            [sys.executable, "-c", code, str(path), str(n_demos), str(data_seed),
+             str(expert_batch)], cwd=REPO, check=True), wait=lambda _: None)
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(path, target)
     return seconds
 
 
-def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    return out, time.perf_counter() - t0
-
-
 def measure_cost(
     cands: Sequence[Candidate], datasets: Mapping[str, wdata.EpisodeDataset], *, seeds: int,
     repeats: int, eval_repeats: int, eval_seed: int = 0, methods: Sequence[str] = METHODS,
-    log: Callable[[str], None] = lambda s: None,
+    n_envs: int | None = None, log: Callable[[str], None] = lambda s: None,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Per candidate and method: params, init_s, compile_s, val_s (first validation loss:
     compile + run), eval_first_s (compile + run), chunk_s and eval_s (medians of `repeats`
     and `eval_repeats` rounds, each round timing every candidate and method in turn, so that
     a change of the machine's load shifts them all alike), step_ms, eval_compile_s, fit_s.
 
-    Everything is compiled first, then timed round by round. Each candidate gets its own env
-    (its first evaluation compiles the reset program, as the README command's first method
-    does). The train states are the seeds' fresh ones: a step's time does not depend on the
-    values."""
+    Everything is compiled first, then timed round by round (`harness.timed`). Each
+    candidate gets its own env (its first evaluation compiles the reset program, as the
+    README command's first method does) and evaluates on its `n_eval_envs` random starts
+    (`n_envs` when given) + its protocol starts. The train states are the seeds' fresh ones:
+    a step's time does not depend on the values."""
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(seeds)])
-    key = jax.random.PRNGKey(eval_seed)
     live: dict[tuple[str, str], dict[str, Any]] = {}
     rows: dict[str, dict[str, dict[str, Any]]] = {c.name: {} for c in cands}
     for cand in cands:
         preset, env = cand.preset, P.PushT()
         for method in methods:
             log(f"[{cand.name}] {METHOD_NAMES[method]}: compiling the train chunk ...")
-            cfg = preset.policy_config(method)
-            trainer = make_train(diffusion.make_policy(cfg), preset.train, datasets[cand.name])
-            states, init_s = _timed(lambda t=trainer: t.init_states(keys))
-            t0 = time.perf_counter()
-            run, _ = trainer.compile_train_chunks(states, preset.train.log_every)
-            compile_s = time.perf_counter() - t0
-            (states, _), _ = _timed(lambda r=run, s=states: r(s))  # first run: allocations
-            _, val_s = _timed(lambda t=trainer, s=states: t.val_losses(s))
-            lv = {"run": run, "states": states, "trainer": trainer, "env": env,
-                  "policy": eval_policy(cfg, preset), "preset": preset}
+            trainer = make_train(diffusion.make_policy(preset.policy_config(method)),
+                                 preset.train, datasets[cand.name])
+            states, init_s = timed(lambda t=trainer: t.init_states(keys))
+            (run, _), compile_s = timed(
+                lambda t=trainer, s=states, n=preset.train.log_every: compile_train_chunks(t, s, n),
+                wait=lambda _: None)
+            (states, _), _ = timed(lambda r=run, s=states: r(s))  # first run: allocations
+            _, val_s = timed(lambda t=trainer, s=states: t.val_losses(s))
+            evaluate = curve_eval(preset, method, n_envs=n_envs or preset.n_eval_envs,
+                                  n_seeds=seeds, eval_seed=eval_seed, env=env)
+            lv = {"run": run, "states": states, "trainer": trainer, "evaluate": evaluate}
             log(f"[{cand.name}] {METHOD_NAMES[method]}: compiling the evaluation ...")
-            eval_first_s = _eval_once(lv, key)
+            eval_first_s = _eval_once(lv)
             live[cand.name, method] = lv
             rows[cand.name][method] = {
                 "params": param_count(jax.tree.map(lambda x: x[0], states.params["net"])),
@@ -336,12 +363,12 @@ def measure_cost(
     for rnd in range(repeats):
         log(f"timing round {rnd + 1}/{repeats} of the train chunks ...")
         for (name, method), lv in live.items():
-            (lv["states"], _), dt = _timed(lambda lv=lv: lv["run"](lv["states"]))
+            (lv["states"], _), dt = timed(lambda lv=lv: lv["run"](lv["states"]))
             rows[name][method]["chunk_s_all"].append(dt)
     for rnd in range(eval_repeats):
         log(f"timing round {rnd + 1}/{eval_repeats} of the evaluations ...")
         for (name, method), lv in live.items():
-            rows[name][method]["eval_s_all"].append(_eval_once(lv, key))
+            rows[name][method]["eval_s_all"].append(_eval_once(lv))
     for cand in cands:
         chunk, steps = cand.preset.train.log_every, cand.preset.train.steps
         for r in rows[cand.name].values():
@@ -354,13 +381,10 @@ def measure_cost(
     return rows
 
 
-def _eval_once(lv: Mapping[str, Any], key: jax.Array) -> float:
-    """Seconds of one `evaluate_method` call of a live (compiled) candidate and method."""
-    preset = lv["preset"]
+def _eval_once(lv: Mapping[str, Any]) -> float:
+    """Seconds of one evaluation of a live (compiled) candidate and method."""
     params = lv["trainer"].eval_params(lv["states"])
-    t0 = time.perf_counter()
-    evaluate_method(lv["env"], lv["policy"], params, preset, n_envs=preset.n_eval_envs, key=key)
-    return time.perf_counter() - t0
+    return timed(lambda: lv["evaluate"](params), wait=lambda _: None)[1]
 
 
 def estimate(rows: Mapping[str, Mapping[str, float]], collect_s: float) -> float:
@@ -429,10 +453,11 @@ def run_cost(cands: Sequence[Candidate], args: argparse.Namespace) -> dict[str, 
                   "process ...", flush=True)
             collect[ckey] = collect_seconds(preset.n_demos, preset.expert_batch,
                                             args.data_seed, args.data_dir)
-        datasets[cand.name] = load_demos(args.data_dir, preset, args.data_seed)
+        datasets[cand.name] = load_demos(preset, args.data_seed, args.data_dir)
     rows = measure_cost(cands, datasets, seeds=args.seeds, repeats=args.repeats,
                         eval_repeats=args.eval_repeats, eval_seed=args.eval_seed,
-                        methods=args.methods, log=lambda s: print(s, flush=True))
+                        methods=args.methods, n_envs=args.n_envs,
+                        log=lambda s: print(s, flush=True))
     results = []
     for cand in cands:
         ckey = f"{cand.preset.n_demos}x{cand.preset.expert_batch}"
@@ -444,11 +469,12 @@ def run_cost(cands: Sequence[Candidate], args: argparse.Namespace) -> dict[str, 
         cost_rows(results, baseline=BASELINE, baseline_s=args.baseline_seconds,
                   install_s=args.install_seconds, budget_s=args.budget_seconds),
         cost_columns(BASELINE))
-    report = {"seeds": args.seeds, "repeats": args.repeats, "eval_repeats": args.eval_repeats,
+    report = {"seeds": args.seeds, "n_envs": args.n_envs, "repeats": args.repeats,
+              "eval_repeats": args.eval_repeats,
               "baseline": BASELINE, "baseline_s": args.baseline_seconds,
               "install_s": args.install_seconds, "budget_s": args.budget_seconds,
-              "results": results, "run": run_info()}
-    save_json(out / "cost.json", report)
+              "results": results, "run": rundir.run_info()}
+    rundir.save_json(out / "cost.json", report)
     (out / "cost.md").write_text(
         "# Push-T quick-preset candidates: cost\n\n" + table
         + f"\n`command s`: the README command's time on this machine now, from its parts: "
@@ -461,6 +487,8 @@ def run_cost(cands: Sequence[Candidate], args: argparse.Namespace) -> dict[str, 
           f"`fits`: within {args.budget_seconds:.0f} s.\n")
     print(table, flush=True)
     return report
+
+
 
 
 # ----------------------------------------------------------------------------- --train
@@ -482,107 +510,147 @@ def _last_loss(metrics_path: Path, step: int) -> float | None:
     if not metrics_path.exists():
         return None
     loss = None
-    for line in metrics_path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
+    for rec in rundir.read_jsonl(metrics_path):
         if rec.get("step", math.inf) <= step:
             loss = rec.get("loss")
     return loss
 
 
-def fingerprint(preset: PushTPreset, seeds: Sequence[int], eval_seed: int, data_seed: int,
-                n_points: int) -> str:
+def fingerprint(preset: PushTPreset, seeds: Sequence[int], *, eval_seed: int, data_seed: int,
+                n_envs: int, n_points: int) -> str:
     """What a curve depends on; `--resume` refuses a curve file made with another."""
-    return repr((preset, list(seeds), eval_seed, data_seed, n_points))
+    return repr((preset, list(seeds), eval_seed, data_seed, n_envs, n_points))
 
 
-def train_candidate(
-    cand: Candidate, *, out: Path, data_dir: Path, seeds: Sequence[int], n_points: int,
-    budget: Budget, resume: bool, eval_seed: int = 0, data_seed: int = 0,
-    eval_reserve_s: float = 120.0, methods: Sequence[str] = METHODS,
+def open_record(
+    cand: Candidate, *, out: Path, train_dir: Path, seeds: Sequence[int], n_points: int,
+    n_envs: int | None, resume: bool, eval_seed: int = 0, data_seed: int = 0,
 ) -> dict[str, Any]:
-    """Train and evaluate `cand`'s methods at `n_points` steps; returns the curve record
-    (also `<out>/<name>/curve.json`, rewritten after every point). Stops (checkpointed) when
-    `budget` runs short; `finished` says whether every method reached its last point."""
+    """The curve record of `cand` (`<out>/<name>/curve.json`): the one there with `resume`
+    when its settings match (else a `cli.UsageError`), else a fresh one, the candidate's old
+    files in `out` and `train_dir` removed first. `n_envs`: random starts per seed at each
+    point (None: the preset's `n_eval_envs`)."""
     preset = cand.preset
+    n_envs = preset.n_eval_envs if n_envs is None else n_envs
+    curve_every(preset.train.steps, n_points, preset.train.log_every)  # a bad --points: now
     cdir = Path(out) / cand.name
     curve_file = cdir / "curve.json"
-    fp = fingerprint(preset, seeds, eval_seed, data_seed, n_points)
-    record: dict[str, Any] | None = None
+    fp = fingerprint(preset, seeds, eval_seed=eval_seed, data_seed=data_seed, n_envs=n_envs,
+                     n_points=n_points)
     if resume and curve_file.exists():
-        record = json.loads(curve_file.read_text())
+        record = rundir.load_json(curve_file)
         if record.get("fingerprint") != fp:
-            raise SystemExit(f"{curve_file} was made with other settings (preset, --seeds, "
-                             "--eval-seed, --data-seed or --points); drop --resume or choose "
-                             "another --out")
-    if record is None:
-        shutil.rmtree(cdir, ignore_errors=True)
-        record = {"name": cand.name, "why": cand.why, "preset": describe(preset),
-                  "seeds": list(seeds), "eval_seed": eval_seed, "data_seed": data_seed,
-                  "fingerprint": fp, "methods": {}}
-    record["run"] = run_info()
-    dataset = load_demos(data_dir, preset, data_seed)
+            raise cli.UsageError(
+                f"--resume: {curve_file} was made with other settings (preset, --seeds, "
+                "--eval-seed, --data-seed, --n-envs or --points); drop --resume or choose "
+                "another --out")
+        return record
+    shutil.rmtree(cdir, ignore_errors=True)
+    shutil.rmtree(Path(train_dir) / cand.name, ignore_errors=True)
+    record = {"name": cand.name, "why": cand.why, "preset": describe(preset),
+              "seeds": list(seeds), "eval_seed": eval_seed, "data_seed": data_seed,
+              "n_envs": n_envs, "n_points": n_points, "fingerprint": fp, "methods": {}}
+    rundir.save_json(curve_file, record)
+    return record
+
+
+def params_like(policy: Any, train: TrainConfig, dataset: wdata.EpisodeDataset,
+                n_seeds: int) -> Any:
+    """ShapeDtypeStructs of the seed-stacked eval params `fit` will train (no compute)."""
+    trainer = make_train(policy, train, dataset)
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(n_seeds)])
+    return jax.eval_shape(lambda: trainer.eval_params(trainer.init_states(keys)))
+
+
+def train_method(
+    cand: Candidate, method: str, record: dict[str, Any], *, out: Path, train_dir: Path,
+    dataset: wdata.EpisodeDataset, budget: Budget, eval_reserve_s: float = 60.0,
+    precompile: bool = False, stop_at: int | None = None,
+    log: Callable[[str], None] = print,
+) -> bool:
+    """Train `method` of `cand` with one `fit` call (in `<train_dir>/<name>/<method>`,
+    resumed when it holds a run) and its learning curve as `fit`'s `evaluate_fn`; updates
+    `record` and `<out>/<name>/curve.json`. True when the method reached its last step.
+
+    The method is not started when less than an evaluation's time (its measured one, else
+    `eval_reserve_s`) + 30 s is left; `fit` keeps the same margin before every chunk.
+    `precompile`: compile the rollout program in a background thread while the first train
+    chunk compiles (for GPUs, whose host is otherwise idle). `stop_at`: stop (checkpointed)
+    at that step, as `fit` does; a later call goes on."""
+    preset, seeds = cand.preset, list(record["seeds"])
+    mrec = record["methods"].setdefault(method, {"points": [], "finished": False, "step": 0,
+                                                 "wall_s": 0.0, "calls": []})
+    if mrec["finished"]:
+        return True
+    reserve = max([p["eval_s"] for p in mrec["points"]], default=eval_reserve_s)
+    if budget.remaining() < reserve + 30.0:
+        return False
+    every = curve_every(preset.train.steps, record["n_points"], preset.train.log_every)
+    evaluate = curve_eval(preset, method, n_envs=record["n_envs"], n_seeds=len(seeds),
+                          eval_seed=record["eval_seed"])
+    policy = diffusion.make_policy(preset.policy_config(method))
+    t0 = time.monotonic()
+    pending = evaluate.precompile(params_like(policy, preset.train, dataset, len(seeds))
+                                  ) if precompile else None
+    label = f"[{cand.name}] {METHOD_NAMES[method]}"
+
+    def point(step: int, params: Any) -> dict[str, np.ndarray]:
+        nonlocal pending
+        if pending is not None:
+            pending.wait()
+            pending = None
+        log(f"{label} step {step}: evaluating on {record['n_envs']} + {preset.n_protocol} "
+            f"starts x {len(seeds)} seeds ...")
+        res = evaluate(params)
+        log(f"{label} step {step}: score {res['score'].mean():.3f} success "
+            f"{res['success'].mean():.3f} (protocol {res['protocol_score'].mean():.3f})")
+        return res
+
+    mdir = Path(train_dir) / cand.name / method
+    step0 = mrec["step"]
+    fr = fit(policy, preset.train, dataset, seeds=seeds, run_dir=mdir, resume=True,
+             max_seconds=budget.remaining(), safety_seconds=30.0 + reserve,
+             stop_at=stop_at, evaluate_every=every, evaluate_fn=point, tensorboard=False)
+    wall = time.monotonic() - t0
+    new = [c for c in fr.curves if c["step"] > step0]
+    mrec["points"] = [{"step": int(c["step"]),
+                       "loss": _last_loss(mdir / "metrics.jsonl", int(c["step"])),
+                       "eval_s": float(c["eval_seconds"]), **{k: c[k] for k in CURVE_KEYS}}
+                      for c in fr.curves]
+    mrec["params"] = param_count(jax.tree.map(lambda x: x[0], fr.states.params["net"]))
+    mrec["step"], mrec["finished"] = int(fr.step), bool(fr.finished)
+    mrec["step_ms"] = step_ms(mdir / "metrics.jsonl", preset.train.log_every)
+    mrec["wall_s"] += wall
+    mrec["calls"].append({"wall_s": wall, "steps": int(fr.step) - step0,
+                          "first_chunk_s": fr.first_chunk_seconds,
+                          "eval_s": [float(c["eval_seconds"]) for c in new],
+                          "precompiled": precompile})
+    record["run"] = rundir.run_info()
     record["dataset"] = {"episodes": len(dataset.episode_ends),
                          "steps": int(dataset.obs.shape[0])}
-    steps = curve_steps(preset.train.steps, n_points, preset.train.log_every)
-    env = shared_env()
-    key = jax.random.PRNGKey(eval_seed)
-    stopped = False
-    for method in methods:
-        cfg = preset.policy_config(method)
-        policy, epolicy = diffusion.make_policy(cfg), eval_policy(cfg, preset)
-        mrec = record["methods"].setdefault(method, {"points": [], "train_s": 0.0,
-                                                     "finished": False})
-        mdir = cdir / method
-        done = {p["step"] for p in mrec["points"]}
-        eval_s = max([p["eval_s"] for p in mrec["points"]], default=eval_reserve_s)
-        fresh = not mrec["points"] and not (resume and (mdir / "ckpt").exists())
-        for stop in steps:
-            if stop in done:
-                continue
-            if budget.remaining() < eval_s + 30.0:
-                stopped = True
-                break
-            t0 = time.perf_counter()
-            fr = fit(policy, preset.train, dataset, seeds=seeds, run_dir=mdir,
-                     resume=not fresh, max_seconds=budget.remaining() - eval_s, stop_at=stop)
-            fresh = False
-            mrec["train_s"] += time.perf_counter() - t0
-            if fr.step < stop or budget.remaining() < eval_s:
-                stopped = True
-                break
-            print(f"[{cand.name}] {METHOD_NAMES[method]} step {stop}: evaluating on "
-                  f"{preset.n_eval_envs} + {preset.n_protocol} starts x {len(seeds)} seeds ...",
-                  flush=True)
-            t0 = time.perf_counter()
-            res = evaluate_method(env, epolicy, fr.trainer.eval_params(fr.states), preset,
-                                  n_envs=preset.n_eval_envs, key=key)
-            dt = time.perf_counter() - t0
-            eval_s = max(eval_s if mrec["points"] else 0.0, dt)
-            point = {"step": stop, "loss": _last_loss(mdir / "metrics.jsonl", stop),
-                     "eval_s": dt, **{k: np.asarray(res[k]).tolist() for k in
-                                      ("score", "success", "protocol_score", "protocol_success")}}
-            mrec["points"].append(point)
-            mrec["points"].sort(key=lambda p: p["step"])
-            mrec["finished"] = stop == steps[-1]
-            save_json(curve_file, record)
-            print(f"[{cand.name}] {METHOD_NAMES[method]} step {stop}: score "
-                  f"{np.mean(point['score']):.3f} success {np.mean(point['success']):.3f} "
-                  f"(protocol {np.mean(point['protocol_score']):.3f}) [{dt:.0f} s]", flush=True)
-        if stopped:
-            break
-    record["finished"] = all(record["methods"].get(m, {}).get("finished") for m in methods)
-    save_json(curve_file, record)
-    if record["methods"]:
-        plot_curves({cand.name: record}, cdir / "curves.png")
-    return record
+    record["finished"] = all(record["methods"].get(m, {}).get("finished") for m in METHODS)
+    rundir.save_json(Path(out) / cand.name / "curve.json", record)
+    plot_curves({cand.name: record}, Path(out) / cand.name / "curves.png")
+    if not fr.finished and stop_at is None:
+        log(f"{label}: stopped at step {fr.step} of {preset.train.steps} by --max-seconds")
+    return bool(fr.finished)
+
+
+def step_ms(metrics_path: Path, log_every: int) -> float:
+    """Train milliseconds per step from `fit`'s `metrics.jsonl`: the median gap between the
+    time stamps of consecutive rows `log_every` steps apart, over `log_every` (the gaps
+    that also hold an evaluation, a checkpoint or a compile are the few, so the median
+    leaves them out); NaN with no such gap."""
+    rows = rundir.read_jsonl(metrics_path) if Path(metrics_path).exists() else []
+    gaps = [b["time"] - a["time"] for a, b in zip(rows, rows[1:], strict=False)
+            if b["step"] - a["step"] == log_every]
+    return 1e3 * float(np.median(gaps)) / log_every if gaps else math.nan
 
 
 def summary_rows(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """One row per candidate and method: last point's score / success (mean ± std over
-    seeds), the rise from the first point, whether every seed rose, train and eval time."""
+    seeds), the rise from the first point, whether every seed rose, the method's wall time
+    (training, compiles and curve included), its train ms per step, the median evaluation."""
     rows = []
     for rec in records:
         for method, m in rec["methods"].items():
@@ -601,13 +669,15 @@ def summary_rows(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "rising": (("yes" if bool(np.all(last > first)) else "no")
                            if len(pts) > 1 else ""),
                 "curve (score)": " ".join(f"{np.mean(p['score']):.2f}" for p in pts),
-                "train s": m["train_s"], "eval s": float(np.mean([p["eval_s"] for p in pts])),
+                "wall s": float(m.get("wall_s", math.nan)),
+                "step ms": m.get("step_ms", math.nan),
+                "eval s": float(np.median([p["eval_s"] for p in pts])),
             })
     return rows
 
 
 SUMMARY_COLUMNS = ("candidate", "method", "steps", "score", "success", "protocol score",
-                   "rise", "rising", "curve (score)", "train s", "eval s")
+                   "rise", "rising", "curve (score)", "wall s", "step ms", "eval s")
 
 
 def plot_curves(records: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
@@ -649,42 +719,63 @@ def write_summary(out: Path) -> list[dict[str, Any]]:
     """`<out>/search.json`, `search.md` and `curves.png` from every `<out>/*/curve.json`."""
     records = {}
     for f in sorted(Path(out).glob("*/curve.json")):
-        rec = json.loads(f.read_text())
+        rec = rundir.load_json(f)
         records[rec["name"]] = rec
     order = [n for n in GRID if n in records] + sorted(set(records) - set(GRID))
     records = {n: records[n] for n in order}
     rows = summary_rows(list(records.values()))
-    save_json(Path(out) / "search.json", {"candidates": list(records.values()),
-                                          "summary": rows})
-    knobs = [{"candidate": n, **r["preset"]} for n, r in records.items()]
+    rundir.save_json(Path(out) / "search.json", {"candidates": list(records.values()),
+                                                 "summary": rows})
+    knobs = [{"candidate": n, **r["preset"], "n_envs (curve)": r["n_envs"]}
+             for n, r in records.items()]
     knob_cols = ("candidate", *[k for k in (knobs[0] if knobs else {}) if k != "candidate"])
+    Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "search.md").write_text(
         "# Push-T quick-preset search: learning curves\n\n"
         + markdown_table(rows, SUMMARY_COLUMNS)
         + "\nscore / success: the last point, mean ± std over seeds, on the random starts; "
           "rise: last minus first point's score (mean over seeds); rising: every seed's last "
-          "score above its first; curve: mean score at each point.\n\n## Candidates\n\n"
-        + markdown_table(knobs, knob_cols))
+          "score above its first; curve: mean score at each point; wall s: the method's "
+          "`fit` calls (compiles, training and curve); step ms: train time per step of "
+          "the vmapped seeds (median over chunks); eval s: median seconds of a curve point "
+          "(the first includes the rollout's compile unless it was precompiled).\n\n"
+          "## Candidates\n\n" + markdown_table(knobs, knob_cols))
     if records:
         plot_curves(records, Path(out) / "curves.png")
     return rows
 
 
 def run_train(cands: Sequence[Candidate], args: argparse.Namespace) -> bool:
-    """`--train` for `cands` within `--max-seconds`; True when all finished."""
+    """`--train` for `cands` within `--max-seconds`, every candidate's first method before
+    any candidate's second; True when all finished."""
     budget = Budget(args.max_seconds)
+    out, train_dir = Path(args.out), Path(args.train_dir)
+    precompile = (jax.default_backend() != "cpu") if args.precompile is None else args.precompile
+    seeds = list(range(args.seeds))
+    records = {c.name: open_record(c, out=out, train_dir=train_dir, seeds=seeds,
+                                   n_points=args.points, n_envs=args.n_envs,
+                                   resume=args.resume, eval_seed=args.eval_seed,
+                                   data_seed=args.data_seed) for c in cands}
+    datasets: dict[tuple[int, int], wdata.EpisodeDataset] = {}
     finished = True
-    for cand in cands:
-        rec = train_candidate(cand, out=Path(args.out), data_dir=args.data_dir,
-                              seeds=list(range(args.seeds)), n_points=args.points, budget=budget,
-                              resume=args.resume, eval_seed=args.eval_seed,
-                              data_seed=args.data_seed, eval_reserve_s=args.eval_reserve,
-                              methods=args.methods)
-        if not rec["finished"]:
-            finished = False
+    for method in args.methods:
+        for cand in cands:
+            p = cand.preset
+            if (p.n_demos, p.expert_batch) not in datasets:
+                datasets[p.n_demos, p.expert_batch] = load_demos(p, args.data_seed,
+                                                                 args.data_dir)
+            finished = train_method(
+                cand, method, records[cand.name], out=out, train_dir=train_dir,
+                dataset=datasets[p.n_demos, p.expert_batch], budget=budget,
+                eval_reserve_s=args.eval_reserve, precompile=precompile,
+                log=lambda s: print(s, flush=True))
+            write_summary(out)
+            if not finished:
+                break
+        if not finished:
             break
-    rows = write_summary(Path(args.out))
-    print(markdown_table(rows, SUMMARY_COLUMNS))
+    rows = write_summary(out)
+    print(markdown_table(rows, SUMMARY_COLUMNS), flush=True)
     if not finished:
         print(f"stopped by --max-seconds; continue with --resume --out {args.out}", flush=True)
     return finished
@@ -705,14 +796,13 @@ def run_end_to_end(cand: Candidate, args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         argv = [cand.name, "--preset", cand.name, "--seeds", str(args.seeds), "--out",
                 str(run_dir), "--data", str(Path(tmp) / "demos.npz")]
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", code, *argv], cwd=REPO, check=True)
-        wall = time.perf_counter() - t0
+        _, wall = timed(lambda: subprocess.run([sys.executable, "-c", code, *argv], cwd=REPO,
+                                               check=True), wait=lambda _: None)
     per_seed = json.loads((run_dir / "results_per_seed.json").read_text())
     res = {"name": cand.name, "command_s": wall, "with_install_s": wall + args.install_seconds,
            "budget_s": args.budget_seconds, "per_seed": per_seed["per_seed"],
-           "run": run_info()}
-    save_json(Path(args.out) / "end_to_end" / f"{cand.name}.json", res)
+           "run": rundir.run_info()}
+    rundir.save_json(Path(args.out) / "end_to_end" / f"{cand.name}.json", res)
     print(f"[{cand.name}] README command {wall:.0f} s (+ install {args.install_seconds:.0f} s "
           f"= {wall + args.install_seconds:.0f} s of {args.budget_seconds:.0f} s)", flush=True)
     return res
@@ -721,19 +811,12 @@ def run_end_to_end(cand: Candidate, args: argparse.Namespace) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- CLI
 
 
-def _methods(s: str) -> list[str]:
-    names = [x.strip() for x in s.split(",") if x.strip()]
-    unknown = [m for m in names if m not in METHODS]
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(f"unknown methods {unknown}; choose from {METHODS}")
-    return names
-
-
 def parser() -> argparse.ArgumentParser:
     """CLI flags."""
-    p = argparse.ArgumentParser(prog="python -m experiments.bench.quick_search",
-                                description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli.ArgumentParser(prog="python -m experiments.bench.quick_search",
+                           description=__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter,
+                           epilog=cli.EPILOG)
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--list", action="store_true", help="print the grid and exit")
     mode.add_argument("--cost", action="store_true",
@@ -741,93 +824,109 @@ def parser() -> argparse.ArgumentParser:
                            "the quick preset alongside) and estimate the README command's "
                            "wall time")
     mode.add_argument("--train", action="store_true",
-                      help="train both methods and record a learning curve per candidate")
+                      help="train the methods and record a learning curve per candidate")
     mode.add_argument("--end-to-end", action="store_true", dest="end_to_end",
                       help="time the README command (experiments.pusht) on each candidate, "
                            "fresh process and fresh demos")
     p.add_argument("--only", nargs="+", default=None, metavar="NAME",
-                   help=f"candidates to run (default: all): {', '.join(GRID)}")
-    p.add_argument("--methods", type=_methods, default=list(METHODS),
-                   help="comma-separated methods (default: dp_t,dp_wavelet)")
-    p.add_argument("--out", type=Path, default=REPO / "runs" / "quick_search",
-                   help="output directory (default runs/quick_search)")
-    p.add_argument("--data-dir", type=Path, default=REPO / "runs" / "pusht" / "demos",
-                   dest="data_dir",
-                   help="where the expert demos are kept and collected when missing (default "
-                        "runs/pusht/demos, experiments.pusht's)")
-    p.add_argument("--seeds", type=int, default=3, help="vmapped training seeds (default 3)")
-    p.add_argument("--data-seed", type=int, default=0, dest="data_seed",
+                   help=f"candidates to run (default: all but {SMOKE}): {', '.join(GRID)}")
+    p.add_argument("--methods", type=cli.csv_list(METHODS), default=list(METHODS),
+                   help="comma-separated methods, in the order they run (default: "
+                        "dp_t,dp_wavelet)")
+    p.add_argument("--out", type=Path, default=rundir.RUNS / "quick_search",
+                   help="output directory of the small files: tables, JSON, PNGs (default "
+                        "runs/quick_search)")
+    p.add_argument("--train-dir", type=Path, default=rundir.RUNS / "quick_search_train",
+                   dest="train_dir",
+                   help="--train: where fit's run directories go, <train-dir>/<candidate>/"
+                        "<method> (checkpoints, metrics.jsonl; large); a fresh run of a "
+                        "candidate removes its old one (default runs/quick_search_train)")
+    p.add_argument("--data-dir", type=Path, default=None, dest="data_dir",
+                   help="folder of the expert demo files (collected there when missing; "
+                        "default: experiments.pusht's, runs/pusht/demos)")
+    p.add_argument("--seeds", type=cli.positive_int, default=3,
+                   help="vmapped training seeds (default 3)")
+    p.add_argument("--data-seed", type=cli.nonneg_int, default=0, dest="data_seed",
                    help="seed of the expert demos (default 0)")
-    p.add_argument("--eval-seed", type=int, default=0, dest="eval_seed",
+    p.add_argument("--eval-seed", type=cli.nonneg_int, default=0, dest="eval_seed",
                    help="seed of the evaluation's random starts and sampling noise (default 0)")
-    p.add_argument("--points", type=int, default=5,
-                   help="--train: evaluations along each learning curve, evenly spaced, the "
-                        "last at the final step (default 5)")
-    p.add_argument("--max-seconds", type=float, default=None, dest="max_seconds",
+    p.add_argument("--n-envs", type=cli.positive_int, default=None, dest="n_envs",
+                   help="--train, --cost: random starts per seed of each evaluation, beside "
+                        "the protocol's (default: each candidate's n_eval_envs)")
+    p.add_argument("--points", type=cli.positive_int, default=5,
+                   help="--train: evaluations along each learning curve, evenly spaced at "
+                        "multiples of the train chunk, the last at the final step (default 5)")
+    p.add_argument("--max-seconds", type=cli.nonneg_float, default=None, dest="max_seconds",
                    help="--train: wall-clock budget of this invocation; stops with a "
                         "checkpoint and the points so far (continue with --resume)")
     p.add_argument("--resume", action="store_true",
                    help="--train: continue the curves in --out (without it, a candidate's "
-                        "directory there starts afresh)")
-    p.add_argument("--eval-reserve", type=float, default=120.0, dest="eval_reserve",
-                   help="--train: seconds kept for an evaluation before its first one was "
-                        "timed (default 120)")
-    p.add_argument("--repeats", type=int, default=3,
+                        "files in --out and --train-dir start afresh)")
+    p.add_argument("--eval-reserve", type=cli.nonneg_float, default=60.0, dest="eval_reserve",
+                   help="--train: seconds kept for an evaluation before one was timed "
+                        "(default 60)")
+    p.add_argument("--precompile", action=argparse.BooleanOptionalAction, default=None,
+                   help="--train: compile each rollout program in a background thread while "
+                        "the method's first train chunk compiles (default: on unless JAX "
+                        "runs on the CPU, whose cores the two compiles would share)")
+    p.add_argument("--repeats", type=cli.positive_int, default=3,
                    help="--cost: interleaved timing rounds of one train chunk (default 3)")
-    p.add_argument("--eval-repeats", type=int, default=1, dest="eval_repeats",
+    p.add_argument("--eval-repeats", type=cli.nonneg_int, default=1, dest="eval_repeats",
                    help="--cost: timed evaluations after the first (compiling) one, "
                         "interleaved (default 1)")
-    p.add_argument("--collect-seconds", type=float, default=None, dest="collect_seconds",
+    p.add_argument("--collect-seconds", type=cli.nonneg_float, default=None,
+                   dest="collect_seconds",
                    help="--cost: use this collection time instead of timing one in a fresh "
                         "process")
-    p.add_argument("--install-seconds", type=float, default=90.0, dest="install_seconds",
+    p.add_argument("--install-seconds", type=cli.nonneg_float, default=90.0,
+                   dest="install_seconds",
                    help="seconds the README's `pip install` takes, added to the estimate "
                         "(default 90: BENCHMARKS.md, \"CPU: quick presets and the test suite\")")
-    p.add_argument("--budget-seconds", type=float, default=720.0, dest="budget_seconds",
+    p.add_argument("--budget-seconds", type=cli.positive_float, default=720.0,
+                   dest="budget_seconds",
                    help="the README command's budget, install included (default 720)")
-    p.add_argument("--baseline-seconds", type=float, default=600.0, dest="baseline_seconds",
+    p.add_argument("--baseline-seconds", type=cli.positive_float, default=600.0,
+                   dest="baseline_seconds",
                    help="--cost: the README command's wall time with the quick preset, "
                         "install included, on the machine the budget is for; each "
                         "candidate's is this scaled by its cost ratio to quick (default 600: "
                         "about 10 minutes on the 2-core CPU; BENCHMARKS.md, \"CPU: quick "
                         "presets and the test suite\")")
-    p.add_argument("--compile-cache", type=Path, default=None, dest="compile_cache",
-                   help="JAX persistent compilation cache (default <out>/xla_cache): a resumed "
-                        "fit() reuses its compiled train chunk from it instead of compiling "
-                        "again; 'none' turns it off")
+    p.add_argument("--compile-cache", type=Path, default=rundir.RUNS / "jaxcache",
+                   dest="compile_cache",
+                   help="--train: JAX's persistent compilation cache (default runs/jaxcache, "
+                        "experiments.pusht's; JAX_COMPILATION_CACHE_DIR wins): a resumed "
+                        "candidate loads its programs instead of compiling them; 'none' "
+                        "turns it off")
     return p
 
 
-def _enable_compile_cache(args: argparse.Namespace) -> None:
-    path = args.compile_cache if args.compile_cache is not None else Path(args.out) / "xla_cache"
-    if str(path).lower() == "none":
-        return
-    path.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of `python -m experiments.bench.quick_search`."""
-    args = parser().parse_args(argv)
-    for flag in ("seeds", "points", "repeats"):
-        if getattr(args, flag) < 1:
-            raise SystemExit(f"--{flag} must be >= 1, got {getattr(args, flag)}")
-    if args.eval_repeats < 0:
-        raise SystemExit(f"--eval-repeats must be >= 0, got {args.eval_repeats}")
-    cands = select(args.only)
-    if args.list:
-        for c in cands:
-            print(f"{c.name:14s} {c.why}\n{'':14s} {describe(c.preset)}")
-        return
-    if args.cost:
-        run_cost(cands, args)
-    elif args.end_to_end:
-        for c in cands:
-            run_end_to_end(c, args)
-    else:
-        _enable_compile_cache(args)
-        run_train(cands, args)
+    """Entry point of `python -m experiments.bench.quick_search`: a user error (bad flag,
+    unknown candidate, a --resume of other settings) is one line and exit status 2."""
+    p = parser()
+    args = p.parse_args(argv)
+
+    def go() -> None:
+        cands = select(args.only)
+        if args.list:
+            for c in cands:
+                print(f"{c.name:15s} {c.why}\n{'':15s} {describe(c.preset)}")
+            return
+        if args.cost:
+            run_cost(cands, args)
+        elif args.end_to_end:
+            for c in cands:
+                run_end_to_end(c, args)
+        else:
+            for c in cands:
+                with cli.user_errors(f"--points {args.points} ({c.name})"):
+                    curve_every(c.preset.train.steps, args.points, c.preset.train.log_every)
+            if str(args.compile_cache).lower() != "none":
+                enable_compilation_cache(args.compile_cache)
+            run_train(cands, args)
+
+    cli.user_errors_exit(p.prog, go)
 
 
 if __name__ == "__main__":
