@@ -593,6 +593,7 @@ def train_method(
     pending = evaluate.precompile(params_like(policy, preset.train, dataset, len(seeds))
                                   ) if precompile else None
     label = f"[{cand.name}] {METHOD_NAMES[method]}"
+    curve_file = Path(out) / cand.name / "curve.json"
 
     def point(step: int, params: Any) -> dict[str, np.ndarray]:
         nonlocal pending
@@ -601,9 +602,14 @@ def train_method(
             pending = None
         log(f"{label} step {step}: evaluating on {record['n_envs']} + {preset.n_protocol} "
             f"starts x {len(seeds)} seeds ...")
-        res = evaluate(params)
+        res, dt = timed(lambda: evaluate(params), wait=lambda _: None)
         log(f"{label} step {step}: score {res['score'].mean():.3f} success "
             f"{res['success'].mean():.3f} (protocol {res['protocol_score'].mean():.3f})")
+        # provisional until fit returns (its curve rows replace it): a process killed
+        # mid-method still leaves the points so far in curve.json
+        mrec["points"] = [q for q in mrec["points"] if q["step"] < step] + [
+            {"step": step, "loss": None, "eval_s": dt, **{k: res[k] for k in CURVE_KEYS}}]
+        rundir.save_json(curve_file, record)
         return res
 
     mdir = Path(train_dir) / cand.name / method
@@ -629,7 +635,7 @@ def train_method(
     record["dataset"] = {"episodes": len(dataset.episode_ends),
                          "steps": int(dataset.obs.shape[0])}
     record["finished"] = all(record["methods"].get(m, {}).get("finished") for m in METHODS)
-    rundir.save_json(Path(out) / cand.name / "curve.json", record)
+    rundir.save_json(curve_file, record)
     plot_curves({cand.name: record}, Path(out) / cand.name / "curves.png")
     if not fr.finished and stop_at is None:
         log(f"{label}: stopped at step {fr.step} of {preset.train.steps} by --max-seconds")
