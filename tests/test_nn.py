@@ -385,25 +385,34 @@ def test_sinusoidal_embedding_formula():
 
 
 def test_lifting_depth_and_structure():
+    """The core's tree is stacked (wavelet_core): splitters and fusers by level, converters by
+    level + the final smooth, P/U by layer over all levels (fine -> coarse), each drawn on its
+    own; analysis P/U and synthesis P_hat/U_hat have separate weights."""
     assert lifting_depth(10, 3, 2) == 3  # official kitchen: 3 layers for T = 10
     assert lifting_depth(16, 3, 2) == 4
     assert lifting_depth(10, 3, 16) == 1
-    cfg = _tiny_wavelet()  # block_size 8, k 3, d 2 -> depth 2
+    cfg = _tiny_wavelet()  # block_size 8, k 3, d 2 -> depth 2 at both levels
     x = jnp.ones((1, 8, IN_DIM))
-    p = WaveletNet(cfg).init(KEY, x)["params"]["core"]
-    a, s = p["analysis_0"], p["synthesis_0"]
-    assert set(a) == {"P", "U"} and set(a["P"]) == {"layer_0", "layer_1"}
-    # Analysis P/U and synthesis P_hat/U_hat have separate weights.
-    assert not np.allclose(a["P"]["layer_0"]["conv"]["kernel"], s["P"]["layer_0"]["conv"]["kernel"])
-    assert {f"converter_{i}" for i in range(3)} <= set(p)
-    assert {"splitter_0", "splitter_1", "fuser_0", "fuser_1"} <= set(p)
+    p = jax.jit(WaveletNet(cfg).init)(KEY, x)["params"]["core"]
+    assert set(p) == {"splitter", "converter", "fuser", "analysis", "synthesis"}
+    assert set(p["analysis"]) == set(p["synthesis"]) == {"P", "U"}
+    assert p["splitter"]["gpt"]["attn"]["query"]["kernel"].shape == (2, 16, 16)
+    assert p["converter"]["conv"]["conv"]["kernel"].shape == (3, 3, 16, 16)
+    assert p["fuser"]["ln1"]["scale"].shape == (2, 16)
+    k = p["analysis"]["P"]["conv"]["kernel"]
+    assert k.shape == (4, 3, 16, 16)  # 2 levels x 2 layers
+    assert not np.allclose(k[0], k[1]) and not np.allclose(k[0], k[2])
+    assert not np.allclose(k[0], p["synthesis"]["P"]["conv"]["kernel"][0])
+    assert not np.allclose(k[0], p["analysis"]["U"]["conv"]["kernel"][0])
+    expo = jax.eval_shape(WaveletNet(_tiny_wavelet(dilation_schedule="exponential")).init, KEY, x)
+    # dilations (1, 2): depths ceil(7/2) = 4 and ceil(7/4) = 2
+    assert expo["params"]["core"]["synthesis"]["U"]["ln"]["bias"].shape == (6, 16)
 
 
 def test_fixed_lifting_has_no_pu_params():
     cfg = _tiny_wavelet(lifting="haar")
-    p = WaveletNet(cfg).init(KEY, jnp.ones((1, 8, IN_DIM)))["params"]["core"]
-    assert not any(k.startswith(("analysis_", "synthesis_")) for k in p)
-    assert "splitter_0" in p and "converter_0" in p  # still learnable
+    p = jax.eval_shape(WaveletNet(cfg).init, KEY, jnp.ones((1, 8, IN_DIM)))["params"]["core"]
+    assert set(p) == {"splitter", "converter", "fuser"}  # splitters, converters learnable
 
 
 def test_tdiff_pusht_param_count():

@@ -1,9 +1,12 @@
-"""Building blocks shared by every trunk: attention, MLP, causal conv, the lifting P/U stack.
+"""Building blocks shared by every trunk: attention, MLP, causal conv blocks.
 
 All modules take `(B, T, C)` arrays, use the dropout rng name `"dropout"` and a
-`deterministic` call argument. Initialisation follows minGPT / Diffusion Policy: Linear and
-conv weights ~ N(0, 0.02), biases 0, LayerNorm (1, 0). Parameters named `kernel` are the
-ones the official code weight-decays (Linear and Conv1d weights).
+`deterministic` call argument. Every module with dropout also takes `dropout`, a
+`wpjax.nn.dropout.DropoutStream`: given, its masks come from the stream (site by site, in
+call order) instead of Flax's per-site rngs (the wavelet trunks draw all their masks this
+way). Initialisation follows minGPT / Diffusion Policy: Linear and conv weights ~ N(0, 0.02),
+biases 0, LayerNorm (1, 0). Parameters named `kernel` are the ones the official code
+weight-decays (Linear and Conv1d weights).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import jax.numpy as jnp
 
 from wpjax.checks import check_rank
 from wpjax.lifting import causal_conv1d
+from wpjax.nn.dropout import DropoutStream, apply_dropout
 
 INIT_STD = 0.02
 _w_init = nn.initializers.normal(stddev=INIT_STD)
@@ -139,6 +143,7 @@ class MultiHeadAttention(nn.Module):
         *,
         deterministic: bool = True,
         kv: tuple[jax.Array, jax.Array] | None = None,
+        dropout: DropoutStream | None = None,
     ) -> jax.Array:
         if (x_kv is None) == (kv is None):
             raise ValueError("pass exactly one of x_kv (to project) and kv (projected)")
@@ -146,19 +151,19 @@ class MultiHeadAttention(nn.Module):
         h, hs = self.n_head, self.n_embd // self.n_head
         q = self.query(x_q).reshape(b, tq, h, hs)
         k, v = self.key_values(x_kv) if kv is None else kv
+        def drop_weights(a):
+            return apply_dropout(self.Dropout_0, a, deterministic=deterministic, stream=dropout)
+
         if self.impl == "reduce":
-            drop = None if deterministic else (
-                lambda a: self.Dropout_0(a, deterministic=False))
-            y = reduce_attention(q, k, v, mask, dropout=drop)
+            y = reduce_attention(q, k, v, mask, dropout=None if deterministic else drop_weights)
         else:
             logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(hs)
             if mask is not None:
                 logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
-            att = jax.nn.softmax(logits, axis=-1)
-            att = self.Dropout_0(att, deterministic=deterministic)
+            att = drop_weights(jax.nn.softmax(logits, axis=-1))
             y = jnp.einsum("bhqk,bkhd->bqhd", att, v)
-        return self.Dropout_1(self.proj(y.reshape(b, tq, self.n_embd)),
-                              deterministic=deterministic)
+        return apply_dropout(self.Dropout_1, self.proj(y.reshape(b, tq, self.n_embd)),
+                             deterministic=deterministic, stream=dropout)
 
 
 def reduce_attention(
@@ -213,11 +218,14 @@ class MLP(nn.Module):
     gelu: str = "erf"
 
     @nn.compact
-    def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, *, deterministic: bool = True, dropout: DropoutStream | None = None
+    ) -> jax.Array:
         y = dense(self.hidden_mult * self.n_embd, name="fc")(x)
         y = nn.gelu(y, approximate=gelu_is_tanh(self.gelu))
         y = dense(self.n_embd, name="out")(y)
-        return nn.Dropout(self.resid_pdrop)(y, deterministic=deterministic)
+        return apply_dropout(nn.Dropout(self.resid_pdrop), y, deterministic=deterministic,
+                             stream=dropout)
 
 
 class GPTBlock(nn.Module):
@@ -232,15 +240,17 @@ class GPTBlock(nn.Module):
     attn_impl: str = "einsum"
 
     @nn.compact
-    def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, *, deterministic: bool = True, dropout: DropoutStream | None = None
+    ) -> jax.Array:
         check_rank("x", x, 3, "(batch, time, channels)")
         mask = causal_mask(x.shape[1]) if self.causal else None
         h = layer_norm("ln1")(x)
         x = x + MultiHeadAttention(
             self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, self.attn_impl,
-            name="attn")(h, h, mask, deterministic=deterministic)
+            name="attn")(h, h, mask, deterministic=deterministic, dropout=dropout)
         return x + MLP(self.n_embd, self.resid_pdrop, gelu=self.gelu, name="mlp")(
-            layer_norm("ln2")(x), deterministic=deterministic
+            layer_norm("ln2")(x), deterministic=deterministic, dropout=dropout
         )
 
 
@@ -267,6 +277,7 @@ class CrossAttentionBlock(nn.Module):
         mask: jax.Array | None = None,
         *,
         deterministic: bool = True,
+        dropout: DropoutStream | None = None,
     ) -> jax.Array:
         check_rank("q", q, 3, "(batch, time, channels)")
         check_rank("kv", kv, 3, "(batch, time, channels)")
@@ -280,9 +291,10 @@ class CrossAttentionBlock(nn.Module):
         kvn = layer_norm("ln2")(kv)
         q = q + MultiHeadAttention(
             self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop, self.attn_impl,
-            name="attn")(layer_norm("ln1")(q), kvn, mask, deterministic=deterministic)
+            name="attn")(layer_norm("ln1")(q), kvn, mask, deterministic=deterministic,
+                         dropout=dropout)
         return q + MLP(self.n_embd, self.resid_pdrop, gelu=self.gelu, name="mlp")(
-            layer_norm("ln3")(q), deterministic=deterministic
+            layer_norm("ln3")(q), deterministic=deterministic, dropout=dropout
         )
 
 
@@ -331,17 +343,19 @@ class DecoderLayer(nn.Module):
         *,
         deterministic: bool = True,
         memory_kv: tuple[jax.Array, jax.Array] | None = None,
+        dropout: DropoutStream | None = None,
     ) -> jax.Array:
         check_rank("x", x, 3, "(batch, time, channels)")
         if memory is not None:
             check_rank("memory", memory, 3, "(batch, cond_tokens, channels)")
+        det, drop = deterministic, dropout
         h = self.ln1(x)
-        x = x + self.self_attn(h, h, mask, deterministic=deterministic)
-        x = x + self.cross_attn(self.ln2(x), memory, mem_mask, deterministic=deterministic,
-                                kv=memory_kv)
+        x = x + self.self_attn(h, h, mask, deterministic=det, dropout=drop)
+        x = x + self.cross_attn(self.ln2(x), memory, mem_mask, deterministic=det, kv=memory_kv,
+                                dropout=drop)
         h = nn.gelu(self.fc(self.ln3(x)), approximate=gelu_is_tanh(self.gelu))
-        h = self.Dropout_0(h, deterministic=deterministic)
-        h = self.Dropout_1(self.out(h), deterministic=deterministic)
+        h = apply_dropout(self.Dropout_0, h, deterministic=det, stream=drop)
+        h = apply_dropout(self.Dropout_1, self.out(h), deterministic=det, stream=drop)
         return x + h
 
 
@@ -383,10 +397,12 @@ class ConvBlock(nn.Module):
     conv_impl: str = "conv"
 
     @nn.compact
-    def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, *, deterministic: bool = True, dropout: DropoutStream | None = None
+    ) -> jax.Array:
         y = CausalConv(self.n_embd, self.kernel_size, self.dilation, self.causal,
                        impl=self.conv_impl, name="conv")(layer_norm("ln")(x))
-        y = nn.Dropout(self.pdrop)(y, deterministic=deterministic)
+        y = apply_dropout(nn.Dropout(self.pdrop), y, deterministic=deterministic, stream=dropout)
         return x + y if self.skip else y
 
 
@@ -397,36 +413,12 @@ class MLPBlock(nn.Module):
     pdrop: float = 0.1
 
     @nn.compact
-    def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, *, deterministic: bool = True, dropout: DropoutStream | None = None
+    ) -> jax.Array:
         y = dense(self.n_embd, name="fc")(layer_norm("ln")(x))
-        return x + nn.Dropout(self.pdrop)(y, deterministic=deterministic)
-
-
-class LiftingStack(nn.Module):
-    """Learnable P or U `(B, T, C) -> (B, T, C)`: [LN -> conv(C->C, k, d) -> dropout] x depth.
-
-    No residual and no nonlinearity, as the official PNet/UNet. `causal=False` gives the
-    paper's non-causal ("same"-padded) ablation (Table 5).
-    """
-
-    n_embd: int
-    depth: int
-    kernel_size: int = 3
-    dilation: int = 2
-    causal: bool = True
-    pdrop: float = 0.1
-    conv_impl: str = "conv"
-
-    @nn.compact
-    def __call__(self, x: jax.Array, *, deterministic: bool = True) -> jax.Array:
-        if self.depth < 1:
-            raise ValueError(f"depth must be >= 1, got {self.depth}")
-        for i in range(self.depth):
-            x = ConvBlock(
-                self.n_embd, self.kernel_size, self.dilation, self.causal,
-                skip=False, pdrop=self.pdrop, conv_impl=self.conv_impl, name=f"layer_{i}",
-            )(x, deterministic=deterministic)
-        return x
+        return x + apply_dropout(nn.Dropout(self.pdrop), y, deterministic=deterministic,
+                                 stream=dropout)
 
 
 __all__ = [
@@ -439,7 +431,6 @@ __all__ = [
     "CrossAttentionBlock",
     "DecoderLayer",
     "GPTBlock",
-    "LiftingStack",
     "MLPBlock",
     "MultiHeadAttention",
     "WaveletAux",

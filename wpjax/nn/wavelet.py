@@ -1,47 +1,34 @@
 """Wavelet policy networks: redundant multi-level lifting with learnable P/U, converters, fusers.
 
 `WaveletNet` is the BeT trunk of the official code; `DPWavelet` keeps Diffusion Policy's
-condition memory and replaces DP-T's decoder stack with the same lifting network, whose
-attention splitters and fusers also cross-attend to the memory. Both return the streams the
-wavelet losses need in a `WaveletAux`.
+condition memory and replaces DP-T's decoder stack with the same lifting network
+(`wpjax.nn.wavelet_core.WaveletCore`), whose attention splitters and fusers also
+cross-attend to the memory. Both return the streams the wavelet losses need in a
+`WaveletAux`. Their lifting options are one set of fields (`LiftingOptions`) shared by
+`WaveletConfig` and `DPWaveletConfig`.
 
-One level, streams all `(B, T, C)` (no downsampling: even and odd are copies):
-  analysis   even = odd = splitter(x);  d = odd - P(even);  s = even + U(d)
-  converters d' = conv_l(d) per level, s_L' = conv_L(s_L) for the final smooth
-  synthesis  (coarse -> fine)  e = s - U_hat(d');  o = d' + P_hat(e);  s_{l-1} = fuser(e, o)
+The core's parameters are stacked by level and by layer (`wavelet_core`'s docstring has the
+tree); `convert_params` maps a tree of the earlier per-level layout (`core/splitter_0`,
+`core/analysis_0/P/layer_0`, ...) onto it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+import re
+from collections.abc import Mapping
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from wpjax import lifting as _lifting
-from wpjax.checks import check_rank, check_shape
-from wpjax.nn.blocks import (
-    INIT_STD,
-    MLP,
-    ConvBlock,
-    CrossAttentionBlock,
-    DecoderLayer,
-    GPTBlock,
-    LiftingStack,
-    MLPBlock,
-    MultiHeadAttention,
-    WaveletAux,
-    causal_mask,
-    check_attn_impl,
-    dense,
-    gelu_is_tanh,
-    layer_norm,
-    lifting_depth,
-)
+from wpjax.checks import check_shape
+from wpjax.nn.blocks import INIT_STD, WaveletAux, check_attn_impl, dense, gelu_is_tanh, layer_norm
 from wpjax.nn.tdiff import ActionStem, ConditionEncoder, dp_masks
+from wpjax.nn.wavelet_core import FUSERS, KINDS, LIFTINGS, MemoryCrossFuser, WaveletCore
 
 Kind = Literal["identity", "mlp", "conv", "attention"]
 LiftingKind = Literal["learned", "haar", "db2"]
@@ -49,51 +36,27 @@ DilationSchedule = Literal["constant", "exponential"]
 FuserKind = Literal["cross", "mean"]
 ConvImpl = Literal["conv", "matmul"]
 
-_KINDS = ("identity", "mlp", "conv", "attention")
-_LIFTINGS = ("learned", "haar", "db2")
 _SCHEDULES = ("constant", "exponential")
-_FUSERS = ("cross", "mean")
 
 
 def level_dilations(
     n_levels: int, dilation: int, schedule: str | tuple[int, ...]
 ) -> tuple[int, ...]:
-    """Per-level P/U dilations, fine -> coarse.
+    """Per-level P/U dilations, fine -> coarse (`wpjax.lifting.dilation_schedule`).
 
     "constant": `dilation` at every level (official code: 2); "exponential": 2**l for
-    l = 0..L-1 (WaveNet; same as `wpjax.lifting.dilation_schedule`); or an explicit tuple.
+    l = 0..L-1 (WaveNet); or an explicit tuple of L positive ints.
     """
     if dilation < 1:
         raise ValueError(f"dilation must be >= 1, got {dilation}")
-    if isinstance(schedule, tuple):
-        if len(schedule) != n_levels or any(int(d) < 1 for d in schedule):
-            raise ValueError(
-                f"dilation_schedule must be {n_levels} positive ints, got {schedule!r}")
-        return tuple(int(d) for d in schedule)
-    if schedule not in _SCHEDULES:
+    if not isinstance(schedule, tuple) and schedule not in _SCHEDULES:
         raise ValueError(
             f"dilation_schedule must be one of {_SCHEDULES} or a tuple, got {schedule!r}")
-    if schedule == "constant":
-        return (dilation,) * n_levels
-    return tuple(2**lvl for lvl in range(n_levels))
-
-
-def _check_lifting_options(cfg) -> None:
-    """Shared validation of the lifting fields of WaveletConfig / DPWaveletConfig."""
-    for name, allowed in (("splitter", _KINDS), ("converter", _KINDS), ("lifting", _LIFTINGS),
-                          ("fuser", _FUSERS)):
-        if getattr(cfg, name) not in allowed:
-            raise ValueError(f"{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
-    check_attn_impl(cfg.attn_impl)
-    if cfg.conv_impl not in _lifting.CONV_IMPLS:
-        raise ValueError(f"conv_impl must be one of {_lifting.CONV_IMPLS}, got {cfg.conv_impl!r}")
-    if cfg.kernel_size < 2:
-        raise ValueError(f"kernel_size must be >= 2, got {cfg.kernel_size}")
-    if cfg.lifting_depth is not None and cfg.lifting_depth < 1:
-        raise ValueError(f"lifting_depth must be >= 1 or None, got {cfg.lifting_depth}")
-    if cfg.lifting != "learned" and not cfg.causal:
-        raise ValueError("causal=False (non-causal P/U ablation) needs lifting='learned'")
-    cfg.dilations()  # validates dilation and dilation_schedule
+    spec = (dilation,) * n_levels if schedule == "constant" else schedule
+    try:
+        return _lifting.dilation_schedule(n_levels, spec)
+    except ValueError as e:
+        raise ValueError(f"dilation_schedule: {e}") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -101,13 +64,82 @@ def _check_lifting_options(cfg) -> None:
 
 
 @dataclasses.dataclass(frozen=True)
-class WaveletConfig:
-    """WaveletNet (BeT variant) sizes and ablation switches.
+class LiftingOptions:
+    """The lifting network's fields, shared by `WaveletConfig` and `DPWaveletConfig`.
+
+    `kernel_size`, `dilation`, `dilation_schedule` ("constant" = `dilation` at every level,
+    "exponential" = 2**l, or a tuple): P/U convolutions per level; `lifting_depth`: P/U layers
+    per level, None = ceil((T-1)/((k-1) d)), T the window or horizon; `causal=False` makes
+    P/U/P_hat/U_hat "same"-padded (Table 5); `lifting="haar"|"db2"` replaces them with fixed
+    lifting steps (Table 6) while splitters and converters stay learnable; `splitter`,
+    `converter`: kind of each (`Kind`); `fuser`: "cross" (even attends odd) or "mean".
+    Execution only (the same function and parameters): `conv_impl`, the form of every
+    dilated conv (`wpjax.lifting.causal_conv1d`); `attn_impl`, every attention's
+    (`MultiHeadAttention.impl`); `unroll`, levels and P/U layers as Python loops instead of
+    `lax.scan` (a larger program that compiles longer).
+    """
+
+    kernel_size: int = 3
+    dilation: int = 2
+    dilation_schedule: DilationSchedule | tuple[int, ...] = "constant"
+    lifting_depth: int | None = None
+    causal: bool = True
+    lifting: LiftingKind = "learned"
+    splitter: Kind = "attention"
+    converter: Kind = "conv"
+    fuser: FuserKind = "cross"
+    # "matmul": 1.32x faster train step than "conv" for the BeT kitchen config on an H200 and
+    # 1.30x for the DP Push-T config on an H100 (docs/performance.md, "conv impl")
+    conv_impl: ConvImpl = "matmul"
+    # "einsum" or "reduce" (`MultiHeadAttention.impl`)
+    attn_impl: str = "einsum"
+    unroll: bool = False
+
+    @property
+    def levels(self) -> int:
+        """Number of lifting levels."""
+        raise NotImplementedError
+
+    def dilations(self) -> tuple[int, ...]:
+        """P/U dilation of each level, fine -> coarse."""
+        return level_dilations(self.levels, self.dilation, self.dilation_schedule)
+
+    def _check_lifting_options(self) -> None:
+        for name, allowed in (("splitter", KINDS), ("converter", KINDS),
+                              ("lifting", LIFTINGS), ("fuser", FUSERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        check_attn_impl(self.attn_impl)
+        if self.conv_impl not in _lifting.CONV_IMPLS:
+            raise ValueError(
+                f"conv_impl must be one of {_lifting.CONV_IMPLS}, got {self.conv_impl!r}")
+        if self.kernel_size < 2:
+            raise ValueError(f"kernel_size must be >= 2, got {self.kernel_size}")
+        if self.lifting_depth is not None and self.lifting_depth < 1:
+            raise ValueError(f"lifting_depth must be >= 1 or None, got {self.lifting_depth}")
+        if self.lifting != "learned" and not self.causal:
+            raise ValueError("causal=False (non-causal P/U ablation) needs lifting='learned'")
+        self.dilations()  # validates dilation and dilation_schedule
+
+    def core(self, *, n_embd: int, n_head: int, length: int, attn_pdrop: float,
+             resid_pdrop: float, gelu: str = "erf") -> WaveletCore:
+        """The `WaveletCore` of these options for a trunk of the given sizes."""
+        return WaveletCore(
+            n_embd, n_head, self.dilations(), length, self.kernel_size, self.lifting_depth,
+            self.causal, self.lifting, self.splitter, self.converter, self.fuser, attn_pdrop,
+            resid_pdrop, self.conv_impl, gelu, self.attn_impl, self.unroll, name="core")
+
+    @classmethod
+    def _preset(cls, overrides: Mapping[str, Any], **base: Any):
+        return dataclasses.replace(cls(**base), **overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class WaveletConfig(LiftingOptions):
+    """WaveletNet (BeT variant) sizes, plus the lifting options (`LiftingOptions`).
 
     `out_dim`: head width (BeT: n_bins * (1 + action_dim)). `block_size`: window T, which also
-    sets the P/U depth ceil((T-1)/((k-1) d)) unless `lifting_depth` is given. `causal=False`
-    makes P/U/P_hat/U_hat "same"-padded (Table 5); `lifting="haar"|"db2"` replaces them with
-    fixed lifting steps (Table 6) while splitters and converters stay learnable.
+    sets the P/U depth unless `lifting_depth` is given.
     """
 
     out_dim: int = 640
@@ -118,21 +150,6 @@ class WaveletConfig:
     embd_pdrop: float = 0.1
     resid_pdrop: float = 0.1
     attn_pdrop: float = 0.1
-    kernel_size: int = 3
-    dilation: int = 2
-    dilation_schedule: DilationSchedule | tuple[int, ...] = "constant"
-    lifting_depth: int | None = None
-    causal: bool = True
-    lifting: LiftingKind = "learned"
-    splitter: Kind = "attention"
-    converter: Kind = "conv"
-    fuser: FuserKind = "cross"
-    # "matmul": 1.32x faster train step than "conv" for the BeT kitchen config on an H200
-    # (BENCHMARKS.md, GPU session 2); the same function and parameters
-    conv_impl: ConvImpl = "matmul"
-    # how every attention forms scores and weighted sums (`MultiHeadAttention.impl`):
-    # "einsum" or "reduce"; the same function and parameters
-    attn_impl: str = "einsum"
 
     def __post_init__(self) -> None:
         for name in ("out_dim", "block_size", "n_levels", "n_embd", "n_head"):
@@ -140,35 +157,34 @@ class WaveletConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_embd % self.n_head:
             raise ValueError(f"n_embd={self.n_embd} must be divisible by n_head={self.n_head}")
-        _check_lifting_options(self)
+        self._check_lifting_options()
 
-    def dilations(self) -> tuple[int, ...]:
-        """P/U dilation of each level, fine -> coarse."""
-        return level_dilations(self.n_levels, self.dilation, self.dilation_schedule)
+    @property
+    def levels(self) -> int:
+        """Number of lifting levels (`n_levels`)."""
+        return self.n_levels
 
     @classmethod
     def kitchen(cls, **overrides) -> WaveletConfig:
         """Kitchen: 4 levels, 120 embd, 6 heads, window 10, attn splitter, conv converters."""
-        return dataclasses.replace(cls(), **overrides)
+        return cls._preset(overrides)
 
     paper = kitchen
 
     @classmethod
     def carla(cls, **overrides) -> WaveletConfig:
         """Official CARLA: 3 levels, 256 embd, 4 heads, window 10, dropout 0.6 (32 bins x 3)."""
-        base = cls(out_dim=96, n_levels=3, n_embd=256, n_head=4,
-                   embd_pdrop=0.6, resid_pdrop=0.6, attn_pdrop=0.6)
-        return dataclasses.replace(base, **overrides)
+        return cls._preset(overrides, out_dim=96, n_levels=3, n_embd=256, n_head=4,
+                           embd_pdrop=0.6, resid_pdrop=0.6, attn_pdrop=0.6)
 
     @classmethod
     def quick(cls, **overrides) -> WaveletConfig:
         """Tiny CPU preset for tests and smoke runs."""
-        base = cls(out_dim=8, block_size=8, n_levels=2, n_embd=16, n_head=2)
-        return dataclasses.replace(base, **overrides)
+        return cls._preset(overrides, out_dim=8, block_size=8, n_levels=2, n_embd=16, n_head=2)
 
 
 @dataclasses.dataclass(frozen=True)
-class DPWaveletConfig:
+class DPWaveletConfig(LiftingOptions):
     """DP-Wavelet: DP-T's condition memory + a lifting network in place of its decoder stack.
 
     Levels = `n_levels` or, by default, floor(n_layer / 2) + 1 (official). Attention uses
@@ -188,25 +204,11 @@ class DPWaveletConfig:
     p_drop_attn: float = 0.01
     causal_attn: bool = True
     n_levels: int | None = None
-    kernel_size: int = 3
-    dilation: int = 2
-    dilation_schedule: DilationSchedule | tuple[int, ...] = "constant"
-    lifting_depth: int | None = None
-    causal: bool = True
-    lifting: LiftingKind = "learned"
-    splitter: Kind = "attention"
-    converter: Kind = "conv"
     fuser: FuserKind = "mean"
-    # "matmul": 1.30x faster train step than "conv" for the Push-T config on an H100
-    # (BENCHMARKS.md, GPU session 3); the same function and parameters
-    conv_impl: ConvImpl = "matmul"
     # GELU of every feed-forward (decoder layers, fusers): "erf" (torch's exact form, the
     # official one) or "tanh" (its approximation, fused into the matmul on a GPU;
     # DiffusionConfig.inference_gelu sets it for sampling only), as TDiffConfig.gelu
     gelu: str = "erf"
-    # how every attention forms scores and weighted sums, as TDiffConfig.attn_impl
-    # (DiffusionConfig.inference_attn_impl sets it for sampling only)
-    attn_impl: str = "einsum"
 
     def __post_init__(self) -> None:
         gelu_is_tanh(self.gelu)
@@ -217,245 +219,24 @@ class DPWaveletConfig:
             raise ValueError(f"n_levels must be >= 1 or None, got {self.n_levels}")
         if self.n_emb % self.n_head:
             raise ValueError(f"n_emb={self.n_emb} must be divisible by n_head={self.n_head}")
-        _check_lifting_options(self)
+        self._check_lifting_options()
 
     @property
     def levels(self) -> int:
         """Number of lifting levels (official: floor(n_layer / 2) + 1, 5 for 8 layers)."""
         return self.n_levels if self.n_levels is not None else math.floor(self.n_layer / 2) + 1
 
-    def dilations(self) -> tuple[int, ...]:
-        """P/U dilation of each level, fine -> coarse."""
-        return level_dilations(self.levels, self.dilation, self.dilation_schedule)
-
     @classmethod
     def pusht(cls, **overrides) -> DPWaveletConfig:
         """DP-T's low-dim Push-T settings (horizon 16, 8 layers -> 5 levels, 4 heads, 256 embd)."""
-        return dataclasses.replace(cls(), **overrides)
+        return cls._preset(overrides)
 
     paper = pusht
 
     @classmethod
     def quick(cls, **overrides) -> DPWaveletConfig:
         """Tiny CPU preset for tests and smoke runs (2 levels)."""
-        base = cls(horizon=8, n_obs_steps=2, n_layer=2, n_head=2, n_emb=16)
-        return dataclasses.replace(base, **overrides)
-
-
-# --------------------------------------------------------------------------------------------
-# Sub-networks
-
-
-class MemoryCrossFuser(nn.Module):
-    """BeT fuser plus memory `(B,T,C) x (B,T,C) x (B,S,C) -> (B,T,C)`.
-
-    e + attn(LN e, LN o, mask); + attn(LN, memory, mem_mask); + MLP(LN); all pre-LN residual.
-    """
-
-    n_embd: int
-    n_head: int
-    pdrop: float
-    gelu: str = "erf"
-    attn_impl: str = "einsum"
-
-    @nn.compact
-    def __call__(
-        self,
-        even: jax.Array,
-        odd: jax.Array,
-        memory: jax.Array,
-        mask: jax.Array | None,
-        mem_mask: jax.Array | None,
-        *,
-        deterministic: bool = True,
-    ) -> jax.Array:
-        p, impl = self.pdrop, self.attn_impl
-        on = layer_norm("ln_kv")(odd)
-        x = even + MultiHeadAttention(self.n_embd, self.n_head, p, p, impl, name="attn")(
-            layer_norm("ln1")(even), on, mask, deterministic=deterministic
-        )
-        x = x + MultiHeadAttention(self.n_embd, self.n_head, p, p, impl, name="cross_attn")(
-            layer_norm("ln2")(x), memory, mem_mask, deterministic=deterministic
-        )
-        y = MLP(self.n_embd, p, gelu=self.gelu, name="mlp")(
-            layer_norm("ln3")(x), deterministic=deterministic)
-        return x + y
-
-
-class _Stream(nn.Module):
-    """A splitter or converter `(B, T, C) -> (B, T, C)` of one `kind` (see `Kind`).
-
-    identity; mlp = residual LN -> Linear; conv = residual LN -> causal conv (k, d=1);
-    attention = pre-LN causal GPT block, or with `memory` a DP decoder layer.
-    """
-
-    kind: str
-    n_embd: int
-    n_head: int
-    kernel_size: int
-    attn_pdrop: float
-    resid_pdrop: float
-    conv_impl: str = "conv"
-    gelu: str = "erf"
-    attn_impl: str = "einsum"
-
-    @nn.compact
-    def __call__(self, x, memory=None, mask=None, mem_mask=None, *, deterministic: bool = True):
-        if self.kind == "identity":
-            return x
-        if self.kind == "mlp":
-            return MLPBlock(self.n_embd, self.resid_pdrop, name="mlp")(
-                x, deterministic=deterministic)
-        if self.kind == "conv":
-            return ConvBlock(self.n_embd, self.kernel_size, 1, True, skip=True,
-                             pdrop=self.resid_pdrop, conv_impl=self.conv_impl,
-                             name="conv")(x, deterministic=deterministic)
-        if memory is not None:
-            return DecoderLayer(self.n_embd, self.n_head, self.attn_pdrop, self.gelu,
-                                self.attn_impl, name="decoder")(x, memory, mask, mem_mask,
-                                                                deterministic=deterministic)
-        return GPTBlock(self.n_embd, self.n_head, self.attn_pdrop, self.resid_pdrop,
-                        gelu=self.gelu, attn_impl=self.attn_impl, name="gpt")(
-            x, deterministic=deterministic)
-
-
-class _PU(nn.Module):
-    """Learnable predict and update stacks of one level: `P, U: (B, T, C) -> (B, T, C)`."""
-
-    n_embd: int
-    depth: int
-    kernel_size: int
-    dilation: int
-    causal: bool
-    pdrop: float
-    conv_impl: str = "conv"
-
-    def setup(self) -> None:
-        args = (self.n_embd, self.depth, self.kernel_size, self.dilation, self.causal, self.pdrop,
-                self.conv_impl)
-        self.P = LiftingStack(*args)
-        self.U = LiftingStack(*args)
-
-    def analyze(self, even, odd, *, deterministic: bool):
-        d = odd - self.P(even, deterministic=deterministic)
-        return even + self.U(d, deterministic=deterministic), d
-
-    def synthesize(self, s, d, *, deterministic: bool):
-        even = s - self.U(d, deterministic=deterministic)
-        return even, d + self.P(even, deterministic=deterministic)
-
-    def __call__(self, even, odd, *, deterministic: bool = True):
-        return self.analyze(even, odd, deterministic=deterministic)
-
-
-class WaveletCore(nn.Module):
-    """Lifting network `(B, T, C) [, memory (B, S, C)] -> ((B, T, C), WaveletAux)`.
-
-    Without memory it is the BeT WaveletNet body; with memory (DP-Wavelet) attention splitters
-    and fusers are DP decoder layers that also cross-attend to the memory under `mem_mask`.
-    `mask` is the self-attention mask for the memory case (DP's causal mask or None).
-    `gelu` is the GELU form of every feed-forward in it ("erf", the official, or "tanh");
-    `attn_impl` is every attention's `MultiHeadAttention.impl`.
-    """
-
-    n_embd: int
-    n_head: int
-    dilations: tuple[int, ...]
-    length: int
-    kernel_size: int = 3
-    lifting_depth: int | None = None
-    causal: bool = True
-    lifting: str = "learned"
-    splitter: str = "attention"
-    converter: str = "conv"
-    fuser: str = "cross"
-    attn_pdrop: float = 0.1
-    resid_pdrop: float = 0.1
-    conv_impl: str = "conv"
-    gelu: str = "erf"
-    attn_impl: str = "einsum"
-
-    def _depth(self, dil: int) -> int:
-        if self.lifting_depth is not None:
-            return self.lifting_depth
-        return lifting_depth(self.length, self.kernel_size, dil)
-
-    @nn.compact
-    def __call__(
-        self,
-        x: jax.Array,
-        memory: jax.Array | None = None,
-        mask: jax.Array | None = None,
-        mem_mask: jax.Array | None = None,
-        *,
-        deterministic: bool = True,
-    ) -> tuple[jax.Array, WaveletAux]:
-        check_rank("x", x, 3, "(batch, time, channels)")
-        n_levels = len(self.dilations)
-        det = deterministic
-        stream = dict(n_embd=self.n_embd, n_head=self.n_head, kernel_size=self.kernel_size,
-                      attn_pdrop=self.attn_pdrop, resid_pdrop=self.resid_pdrop,
-                      conv_impl=self.conv_impl, gelu=self.gelu, attn_impl=self.attn_impl)
-        if memory is None:
-            mask = causal_mask(x.shape[1])  # BeT blocks are always causal
-        fixed = None if self.lifting == "learned" else _lifting.fixed_level(self.lifting)
-
-        def pu(prefix: str, lvl: int) -> _PU:
-            return _PU(self.n_embd, self._depth(self.dilations[lvl]), self.kernel_size,
-                       self.dilations[lvl], self.causal, self.resid_pdrop, self.conv_impl,
-                       name=f"{prefix}_{lvl}")
-
-        # Analysis, fine -> coarse.
-        smooth, details = x, []
-        for lvl in range(n_levels):
-            even = _Stream(self.splitter, **stream, name=f"splitter_{lvl}")(
-                smooth, memory, mask, mem_mask, deterministic=det
-            )
-            odd = even
-            if fixed is None:
-                smooth, d = pu("analysis", lvl).analyze(even, odd, deterministic=det)
-            else:
-                smooth, d = _lifting.fixed_level_analyze(
-                    fixed, even, odd, dilation=self.dilations[lvl])
-            details.append(d)
-
-        # Converters: one per detail, one for the final smooth.
-        details = [
-            _Stream(self.converter, **stream, name=f"converter_{lvl}")(d, deterministic=det)
-            for lvl, d in enumerate(details)
-        ]
-        smooth = _Stream(self.converter, **stream, name=f"converter_{n_levels}")(
-            smooth, deterministic=det
-        )
-
-        # Synthesis, coarse -> fine; each fuser output is the next finer level's smooth.
-        approx = [smooth]
-        for lvl in reversed(range(n_levels)):
-            d = details[lvl]
-            if fixed is None:
-                even, odd = pu("synthesis", lvl).synthesize(smooth, d, deterministic=det)
-            else:
-                even, odd = _lifting.fixed_level_synthesize(
-                    fixed, smooth, d, dilation=self.dilations[lvl])
-            smooth = self._fuse(lvl, even, odd, memory, mask, mem_mask, det)
-            approx.append(smooth)
-        return smooth, WaveletAux(details=tuple(details), approx=tuple(approx))
-
-    def _fuse(self, lvl, even, odd, memory, mask, mem_mask, det):
-        name, gelu, impl = f"fuser_{lvl}", self.gelu, self.attn_impl
-        p_attn, p_res = self.attn_pdrop, self.resid_pdrop
-        if memory is None:
-            if self.fuser == "cross":
-                return CrossAttentionBlock(self.n_embd, self.n_head, p_attn, p_res, gelu=gelu,
-                                           attn_impl=impl, name=name)(
-                    even, odd, mask, deterministic=det)
-            return GPTBlock(self.n_embd, self.n_head, p_attn, p_res, gelu=gelu, attn_impl=impl,
-                            name=name)(0.5 * (even + odd), deterministic=det)
-        if self.fuser == "cross":
-            return MemoryCrossFuser(self.n_embd, self.n_head, p_attn, gelu, impl, name=name)(
-                even, odd, memory, mask, mem_mask, deterministic=det)
-        return DecoderLayer(self.n_embd, self.n_head, p_attn, gelu, impl, name=name)(
-            0.5 * (even + odd), memory, mask, mem_mask, deterministic=det)
+        return cls._preset(overrides, horizon=8, n_obs_steps=2, n_layer=2, n_head=2, n_emb=16)
 
 
 # --------------------------------------------------------------------------------------------
@@ -480,12 +261,9 @@ class WaveletNet(nn.Module):
         pos = self.param("pos_emb", nn.initializers.normal(INIT_STD), (cfg.block_size, cfg.n_embd))
         h = dense(cfg.n_embd, name="tok_emb")(x) + pos[:t]
         h = nn.Dropout(cfg.embd_pdrop)(h, deterministic=deterministic)
-        h, aux = WaveletCore(
-            cfg.n_embd, cfg.n_head, cfg.dilations(), cfg.block_size, cfg.kernel_size,
-            cfg.lifting_depth, cfg.causal, cfg.lifting, cfg.splitter, cfg.converter, cfg.fuser,
-            cfg.attn_pdrop, cfg.resid_pdrop, cfg.conv_impl, attn_impl=cfg.attn_impl,
-            name="core",
-        )(h, deterministic=deterministic)
+        core = cfg.core(n_embd=cfg.n_embd, n_head=cfg.n_head, length=cfg.block_size,
+                        attn_pdrop=cfg.attn_pdrop, resid_pdrop=cfg.resid_pdrop)
+        h, aux = core(h, deterministic=deterministic)
         out = dense(cfg.out_dim, use_bias=False, name="head")(layer_norm("ln_f")(h))
         return out, aux
 
@@ -515,14 +293,79 @@ class DPWavelet(nn.Module):
             sample, deterministic=deterministic
         )
         mask, mem_mask = dp_masks(x.shape[1], memory.shape[1], cfg.causal_attn)
-        h, aux = WaveletCore(
-            cfg.n_emb, cfg.n_head, cfg.dilations(), cfg.horizon, cfg.kernel_size,
-            cfg.lifting_depth, cfg.causal, cfg.lifting, cfg.splitter, cfg.converter, cfg.fuser,
-            cfg.p_drop_attn, cfg.p_drop_attn, cfg.conv_impl, cfg.gelu, cfg.attn_impl,
-            name="core",
-        )(x, memory, mask, mem_mask, deterministic=deterministic)
+        core = cfg.core(n_embd=cfg.n_emb, n_head=cfg.n_head, length=cfg.horizon,
+                        attn_pdrop=cfg.p_drop_attn, resid_pdrop=cfg.p_drop_attn, gelu=cfg.gelu)
+        h, aux = core(x, memory, mask, mem_mask, deterministic=deterministic)
         out = dense(cfg.action_dim, name="head")(layer_norm("ln_f")(h))
         return out, aux
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters of the earlier per-level layout
+
+_PER_LEVEL = re.compile(r"^(splitter|converter|fuser|analysis|synthesis)_(\d+)$")
+
+
+def _is_old_core(tree: Any) -> bool:
+    return isinstance(tree, Mapping) and bool(tree) and all(
+        _PER_LEVEL.match(str(k)) for k in tree)
+
+
+def _convert_core(core: Mapping, batch_dims: int) -> dict:
+    groups: dict[str, dict[int, Any]] = {}
+    for k, v in core.items():
+        name, level = _PER_LEVEL.match(str(k)).groups()
+        groups.setdefault(name, {})[int(level)] = v
+    ax = batch_dims
+
+    def stack(trees):
+        return jax.tree.map(lambda *xs: jnp.stack(xs, axis=ax), *trees)
+
+    def concat(trees):
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=ax), *trees)
+
+    out = {}
+    for name, by_level in groups.items():
+        if sorted(by_level) != list(range(len(by_level))):
+            raise ValueError(f"core/{name}_l levels must be 0..n-1, got {sorted(by_level)}")
+        levels = [by_level[i] for i in range(len(by_level))]
+        if name not in ("analysis", "synthesis"):
+            out[name] = stack(levels)
+            continue
+        out[name] = {}
+        for part in ("P", "U"):
+            per_level = []
+            for lvl in levels:
+                layers = lvl[part]
+                n = len(layers)
+                if set(layers) != {f"layer_{i}" for i in range(n)}:
+                    raise ValueError(f"core/{name}/{part} layers must be layer_0..layer_{{n-1}}, "
+                                     f"got {sorted(layers)}")
+                per_level.append(stack([layers[f"layer_{i}"] for i in range(n)]))
+            out[name][part] = concat(per_level)
+    return out
+
+
+def convert_params(tree: Any, *, batch_dims: int = 0) -> Any:
+    """A trunk's parameters of the earlier per-level layout -> the stacked layout of today.
+
+    Walks `tree` (params, `{"params": ...}` variables, or any nest of dicts, lists, tuples
+    and named tuples, e.g. optax states whose moments mirror the params) and replaces every
+    WaveletCore subtree of the per-level layout (`splitter_l`, `converter_l`, `fuser_l`,
+    `analysis_l/{P,U}/layer_i`, `synthesis_l/...`) by the stacked one (`splitter`, ...,
+    `analysis/{P,U}` with the levels' layers concatenated, fine -> coarse). Everything else
+    is kept as it is. `batch_dims`: leading axes every leaf carries before the parameter's
+    own (1 for a tree of seeds stacked by `wpjax.train`).
+    """
+    if _is_old_core(tree):
+        return _convert_core(tree, batch_dims)
+    if isinstance(tree, Mapping):
+        return {k: convert_params(v, batch_dims=batch_dims) for k, v in tree.items()}
+    if isinstance(tree, tuple) and hasattr(tree, "_fields"):
+        return type(tree)(*(convert_params(v, batch_dims=batch_dims) for v in tree))
+    if isinstance(tree, list | tuple):
+        return type(tree)(convert_params(v, batch_dims=batch_dims) for v in tree)
+    return tree
 
 
 def count_params(variables) -> int:
@@ -533,11 +376,13 @@ def count_params(variables) -> int:
 __all__ = [
     "DPWavelet",
     "DPWaveletConfig",
+    "LiftingOptions",
     "MemoryCrossFuser",
     "WaveletAux",
     "WaveletConfig",
     "WaveletCore",
     "WaveletNet",
+    "convert_params",
     "count_params",
     "level_dilations",
 ]
