@@ -21,7 +21,6 @@ from wpjax.nn import (
     WaveletAux,
     WaveletConfig,
     WaveletNet,
-    count_params,
 )
 from wpjax.nn.blocks import (
     ATTN_IMPLS,
@@ -32,6 +31,7 @@ from wpjax.nn.blocks import (
     reduce_attention,
 )
 from wpjax.nn.tdiff import sinusoidal_embedding
+from wpjax.trees import param_count
 
 KEY = jax.random.key(0)
 IN_DIM = 5
@@ -421,7 +421,7 @@ def test_tdiff_pusht_param_count():
     shapes = jax.eval_shape(
         model.init, KEY, jnp.zeros((1, 16, 2)), jnp.zeros((1,)), jnp.zeros((1, 2, 20))
     )
-    n = count_params(shapes)
+    n = param_count(shapes)
     c = cfg.n_emb
     attn = 4 * (c * c + c)
     layer = 2 * attn + (c * 4 * c + 4 * c) + (4 * c * c + c) + 3 * 2 * c

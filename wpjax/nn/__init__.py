@@ -7,7 +7,7 @@ trunks) consumed by `wpjax.losses.wavelet_losses`.
 from wpjax.nn.blocks import EMPTY_AUX, WaveletAux
 from wpjax.nn.mingpt import MinGPT, MinGPTConfig
 from wpjax.nn.tdiff import TDiffConfig, TransformerForDiffusion
-from wpjax.nn.wavelet import DPWavelet, DPWaveletConfig, WaveletConfig, WaveletNet, count_params
+from wpjax.nn.wavelet import DPWavelet, DPWaveletConfig, WaveletConfig, WaveletNet
 
 __all__ = [
     "EMPTY_AUX",
@@ -20,5 +20,4 @@ __all__ = [
     "WaveletAux",
     "WaveletConfig",
     "WaveletNet",
-    "count_params",
 ]

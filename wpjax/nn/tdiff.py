@@ -142,7 +142,7 @@ class TDiffConfig:
     p_drop_attn: float = 0.01
     causal_attn: bool = True
     # GELU between the decoder layers' fc and out: "erf" (torch's exact form, DP's) or "tanh"
-    # (its approximation, fused into the matmul on a GPU; DiffusionConfig.inference_gelu sets
+    # (its approximation, fused into the matmul on a GPU; SamplingOptions.gelu sets
     # it for sampling only)
     gelu: str = "erf"
     # how the decoder layers' attentions form scores and weighted sums (`MultiHeadAttention`):

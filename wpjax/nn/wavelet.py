@@ -39,26 +39,6 @@ ConvImpl = Literal["conv", "matmul"]
 _SCHEDULES = ("constant", "exponential")
 
 
-def level_dilations(
-    n_levels: int, dilation: int, schedule: str | tuple[int, ...]
-) -> tuple[int, ...]:
-    """Per-level P/U dilations, fine -> coarse (`wpjax.lifting.dilation_schedule`).
-
-    "constant": `dilation` at every level (official code: 2); "exponential": 2**l for
-    l = 0..L-1 (WaveNet); or an explicit tuple of L positive ints.
-    """
-    if dilation < 1:
-        raise ValueError(f"dilation must be >= 1, got {dilation}")
-    if not isinstance(schedule, tuple) and schedule not in _SCHEDULES:
-        raise ValueError(
-            f"dilation_schedule must be one of {_SCHEDULES} or a tuple, got {schedule!r}")
-    spec = (dilation,) * n_levels if schedule == "constant" else schedule
-    try:
-        return _lifting.dilation_schedule(n_levels, spec)
-    except ValueError as e:
-        raise ValueError(f"dilation_schedule: {e}") from None
-
-
 # --------------------------------------------------------------------------------------------
 # Configs
 
@@ -88,8 +68,8 @@ class LiftingOptions:
     splitter: Kind = "attention"
     converter: Kind = "conv"
     fuser: FuserKind = "cross"
-    # "matmul": 1.32x faster train step than "conv" for the BeT kitchen config on an H200 and
-    # 1.30x for the DP Push-T config on an H100 (docs/performance.md, "conv impl")
+    # "matmul": a faster train step than "conv" for both paper configs, seeds vmapped or not
+    # (BENCHMARKS.md, "Wavelet trunks against their baselines")
     conv_impl: ConvImpl = "matmul"
     # "einsum" or "reduce" (`MultiHeadAttention.impl`)
     attn_impl: str = "einsum"
@@ -101,8 +81,19 @@ class LiftingOptions:
         raise NotImplementedError
 
     def dilations(self) -> tuple[int, ...]:
-        """P/U dilation of each level, fine -> coarse."""
-        return level_dilations(self.levels, self.dilation, self.dilation_schedule)
+        """P/U dilation of each level, fine -> coarse (`wpjax.lifting.dilation_schedule`;
+        "constant" is `dilation` at every level)."""
+        if self.dilation < 1:
+            raise ValueError(f"dilation must be >= 1, got {self.dilation}")
+        schedule = self.dilation_schedule
+        if isinstance(schedule, str) and schedule not in _SCHEDULES:
+            raise ValueError(
+                f"dilation_schedule must be one of {_SCHEDULES} or a tuple, got {schedule!r}")
+        spec = (self.dilation,) * self.levels if schedule == "constant" else schedule
+        try:
+            return _lifting.dilation_schedule(self.levels, spec)
+        except ValueError as e:
+            raise ValueError(f"dilation_schedule: {e}") from None
 
     def _check_lifting_options(self) -> None:
         for name, allowed in (("splitter", KINDS), ("converter", KINDS),
@@ -207,7 +198,7 @@ class DPWaveletConfig(LiftingOptions):
     fuser: FuserKind = "mean"
     # GELU of every feed-forward (decoder layers, fusers): "erf" (torch's exact form, the
     # official one) or "tanh" (its approximation, fused into the matmul on a GPU;
-    # DiffusionConfig.inference_gelu sets it for sampling only), as TDiffConfig.gelu
+    # SamplingOptions.gelu sets it for sampling only), as TDiffConfig.gelu
     gelu: str = "erf"
 
     def __post_init__(self) -> None:
@@ -368,11 +359,6 @@ def convert_params(tree: Any, *, batch_dims: int = 0) -> Any:
     return tree
 
 
-def count_params(variables) -> int:
-    """Total number of scalars in a parameter pytree."""
-    return int(sum(jnp.size(p) for p in jax.tree.leaves(variables)))
-
-
 __all__ = [
     "DPWavelet",
     "DPWaveletConfig",
@@ -383,6 +369,4 @@ __all__ = [
     "WaveletCore",
     "WaveletNet",
     "convert_params",
-    "count_params",
-    "level_dilations",
 ]
