@@ -22,7 +22,8 @@ from jax.extend.random import threefry_2x32
 from wpjax.losses import wavelet_losses
 from wpjax.nn import DPWavelet, DPWaveletConfig, WaveletConfig, WaveletNet
 from wpjax.nn.dropout import DropoutStream, apply_dropout, threefry2x32
-from wpjax.nn.wavelet import convert_params, count_params
+from wpjax.nn.wavelet import convert_params
+from wpjax.trees import param_count
 
 KEY = jax.random.key(0)
 IN_DIM, OBS_DIM, ACT_DIM = 5, 6, 3
@@ -79,9 +80,14 @@ def _close(got, want):
 
 
 # BeT and DP trunks differ in their blocks (GPT / cross-attention blocks against decoder
-# layers and the memory fuser), not in the lifting: each variant runs on one of them, the
-# default on both (DP's scanned variant: the vmapped test below)
-CASES = [("bet", "default"), ("bet", "scanned"), ("bet", "db2_exponential"), ("dp", "default"),
+# layers and the memory fuser): both run causal and non-causal, learned and fixed lifting,
+# both fusers; the scanned variant of each also runs vmapped below. The default suite runs
+# every code path once; `-m slow` adds the BeT trunk's remaining variants.
+_SLOW = pytest.mark.slow
+CASES = [("bet", "default"), ("bet", "scanned"),
+         pytest.param("bet", "db2_exponential", marks=_SLOW),
+         pytest.param("bet", "haar_identity_mean", marks=_SLOW),
+         pytest.param("bet", "noncausal", marks=_SLOW), ("dp", "default"),
          ("dp", "exponential_mlp"), ("dp", "haar_identity_mean"), ("dp", "noncausal")]
 
 
@@ -100,10 +106,11 @@ def test_same_function_and_gradients_as_the_per_level_implementation(kind, varia
     _close(grads, convert_params(grads_r))
 
 
-def test_same_function_vmapped_over_seeds():
+@pytest.mark.parametrize("kind", [pytest.param("bet", marks=_SLOW), "dp"])
+def test_same_function_vmapped_over_seeds(kind):
     """Three seeds' trees stacked as `wpjax.train` stacks them: convert with batch_dims=1 and
     vmap the (scanned) trunk; every seed gets its own reference output and gradient."""
-    model, args = _trunk("dp", **VARIANTS["scanned"])
+    model, args = _trunk(kind, **VARIANTS["scanned"])
     olds = [_old_params(model, args, seed) for seed in range(3)]
     new = convert_params(jax.tree.map(lambda *xs: jnp.stack(xs), *olds), batch_dims=1)
     fn = _loss_and_outputs(model.apply)
@@ -138,7 +145,7 @@ def test_convert_params_walks_states_and_rejects_bad_trees():
     old = _old_params(model, args)
     new = convert_params(old)
     assert jax.tree.structure(convert_params(new)) == jax.tree.structure(new)  # no-op
-    assert count_params(new) == count_params(old)
+    assert param_count(new) == param_count(old)
     moments = {"mu": old["params"], "count": jnp.zeros(())}
     state = (moments, [old["params"]])
     got = convert_params(state)
