@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from experiments.bench import eval as bench_eval
@@ -172,3 +173,30 @@ def test_policy_call_timer_rejects_bad_actions():
 
     with pytest.raises(RuntimeError, match="non-finite"):
         bench_policy.time_policy(NaNPolicy(), jnp.float32(0), 2, 1, jax.random.PRNGKey(0))
+
+
+def test_train_table_compares_equal_seed_counts_and_reports_seed_scaling():
+    row = lambda name, seeds, ms: {"group": "DP Push-T", "name": name, "params": 1e6,
+                                   "batch": 8, "seeds": seeds, "ms_per_step": ms,
+                                   "samples_per_s": 8e3 * seeds / ms}
+    result = {"device": "cpu:cpu", "rows": [row("DP-T", 1, 1.0), row("DP-T", 3, 2.0),
+                                            row("DP-Wavelet", 1, 4.0), row("DP-Wavelet", 3, 6.0)]}
+    md = bench_train.to_markdown(result)
+    assert "| DP Push-T | DP-Wavelet | 1.00 | 8 x 1 | 4.00 | 2000 | 0.25x | - |" in md
+    assert "| DP Push-T | DP-Wavelet | 1.00 | 8 x 3 | 6.00 | 4000 | 0.33x | - |" in md
+    assert "| DP Push-T | DP-Wavelet | 3 / 1 | 1.50x |" in md
+    assert "| DP Push-T | DP-T | 3 / 1 | 2.00x |" in md
+    assert bench_train.parser().parse_args(["--seeds", "1", "3"]).seeds == [1, 3]
+    assert "3 / 1" not in bench_train.to_markdown({**result, "rows": result["rows"][1::2]})
+
+
+def test_bench_train_interleaved_rounds_give_the_rows_of_back_to_back_timing():
+    out = bench_train.run(bench_train.parser().parse_args(
+        ["--preset", "quick", "--trunks", "MinGPT", "--interleave", "--chunk", "1",
+         "--repeats", "2"]))
+    (row,) = out["rows"]
+    assert set(row) == {"params", "batch", "seeds", "compile_s", "ms_per_step", "samples_per_s",
+                        "final_loss", "group", "name", "conv_impl"}
+    assert row["compile_s"] > 0 and 0 < row["ms_per_step"] < 1e3 * row["compile_s"]
+    assert row["samples_per_s"] == pytest.approx(row["batch"] / (row["ms_per_step"] / 1e3))
+    assert np.isfinite(row["final_loss"]) and row["params"] > 0
