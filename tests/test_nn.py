@@ -545,3 +545,25 @@ def test_presets():
     assert dataclasses.replace(d, n_layer=4).levels == 3
     with pytest.raises(dataclasses.FrozenInstanceError):
         d.n_head = 256  # type: ignore[misc]
+
+
+def test_both_wavelet_configs_share_the_lifting_options_and_their_checks():
+    from wpjax.nn.wavelet import LiftingOptions
+
+    for cls in (WaveletConfig, DPWaveletConfig):
+        assert issubclass(cls, LiftingOptions)
+        cfg = cls.quick(n_levels=3, dilation=3)
+        assert cfg.dilations() == (3, 3, 3)  # "constant" is `dilation` at every level
+        assert cls.quick(n_levels=3, dilation_schedule="exponential").dilations() == (1, 2, 4)
+        assert cls.quick(n_levels=2, dilation_schedule=(1, 5)).dilations() == (1, 5)
+        for bad, match in (({"dilation_schedule": (1, 2, 3)}, "dilation_schedule"),
+                           ({"dilation": 0}, "dilation must be >= 1"),
+                           ({"converter": "gru"}, "converter must be one of"),
+                           ({"lifting": "db4"}, "lifting must be one of"),
+                           ({"lifting_depth": 0}, "lifting_depth"),
+                           ({"causal": False, "lifting": "db2"}, "causal")):
+            with pytest.raises(ValueError, match=match):
+                cls.quick(n_levels=2, **bad)
+    assert DPWaveletConfig.quick().levels == 2 and DPWaveletConfig.pusht().levels == 5
+    with pytest.raises(TypeError, match="use WaveletConfig or DPWaveletConfig"):
+        LiftingOptions()

@@ -75,9 +75,13 @@ class LiftingOptions:
     attn_impl: str = "einsum"
     unroll: bool = False
 
+    def __post_init__(self) -> None:
+        raise TypeError("LiftingOptions is the shared base of the trunks' configs; use "
+                        "WaveletConfig or DPWaveletConfig")
+
     @property
     def levels(self) -> int:
-        """Number of lifting levels."""
+        """Number of lifting levels (each trunk's config defines it from its own fields)."""
         raise NotImplementedError
 
     def dilations(self) -> tuple[int, ...]:
