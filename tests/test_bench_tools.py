@@ -188,6 +188,8 @@ def test_train_table_compares_equal_seed_counts_and_reports_seed_scaling():
     assert "| DP Push-T | DP-T | 3 / 1 | 2.00x |" in md
     assert bench_train.parser().parse_args(["--seeds", "1", "3"]).seeds == [1, 3]
     assert "3 / 1" not in bench_train.to_markdown({**result, "rows": result["rows"][1::2]})
+    alone = bench_train.to_markdown({**result, "rows": result["rows"][2:]})  # no DP-T row
+    assert "| 6.00 | 4000 | - | - |" in alone and "baseline" not in alone.split("\n", 3)[3]
 
 
 def test_bench_train_interleaved_rounds_give_the_rows_of_back_to_back_timing():

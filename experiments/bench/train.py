@@ -129,7 +129,8 @@ def to_markdown(result: dict) -> str:
     for r in result["rows"]:
         b_name = base.get(r["name"], "")
         b = by_name.get((b_name, r.get("seeds", 1)), by_name.get(b_name))
-        ratio = f"{r['samples_per_s'] / b['samples_per_s']:.2f}x" if b else "baseline"
+        ratio = (f"{r['samples_per_s'] / b['samples_per_s']:.2f}x" if b
+                 else "-" if r["name"] in base else "baseline")  # "-": baseline not run
         comp = f"{r['compile_s']:.0f}" if "compile_s" in r else "-"
         lines.append(f"| {r['group']} | {_label(r)} | {r['params'] / 1e6:.2f} | {r['batch']} x "
                      f"{r.get('seeds', 1)} | {r['ms_per_step']:.2f} | {r['samples_per_s']:.0f} | "
