@@ -21,7 +21,6 @@ from wpjax.nn import (
     WaveletAux,
     WaveletConfig,
     WaveletNet,
-    count_params,
 )
 from wpjax.nn.blocks import (
     ATTN_IMPLS,
@@ -32,6 +31,7 @@ from wpjax.nn.blocks import (
     reduce_attention,
 )
 from wpjax.nn.tdiff import sinusoidal_embedding
+from wpjax.trees import param_count
 
 KEY = jax.random.key(0)
 IN_DIM = 5
@@ -385,25 +385,34 @@ def test_sinusoidal_embedding_formula():
 
 
 def test_lifting_depth_and_structure():
+    """The core's tree is stacked (wavelet_core): splitters and fusers by level, converters by
+    level + the final smooth, P/U by layer over all levels (fine -> coarse), each drawn on its
+    own; analysis P/U and synthesis P_hat/U_hat have separate weights."""
     assert lifting_depth(10, 3, 2) == 3  # official kitchen: 3 layers for T = 10
     assert lifting_depth(16, 3, 2) == 4
     assert lifting_depth(10, 3, 16) == 1
-    cfg = _tiny_wavelet()  # block_size 8, k 3, d 2 -> depth 2
+    cfg = _tiny_wavelet()  # block_size 8, k 3, d 2 -> depth 2 at both levels
     x = jnp.ones((1, 8, IN_DIM))
-    p = WaveletNet(cfg).init(KEY, x)["params"]["core"]
-    a, s = p["analysis_0"], p["synthesis_0"]
-    assert set(a) == {"P", "U"} and set(a["P"]) == {"layer_0", "layer_1"}
-    # Analysis P/U and synthesis P_hat/U_hat have separate weights.
-    assert not np.allclose(a["P"]["layer_0"]["conv"]["kernel"], s["P"]["layer_0"]["conv"]["kernel"])
-    assert {f"converter_{i}" for i in range(3)} <= set(p)
-    assert {"splitter_0", "splitter_1", "fuser_0", "fuser_1"} <= set(p)
+    p = jax.jit(WaveletNet(cfg).init)(KEY, x)["params"]["core"]
+    assert set(p) == {"splitter", "converter", "fuser", "analysis", "synthesis"}
+    assert set(p["analysis"]) == set(p["synthesis"]) == {"P", "U"}
+    assert p["splitter"]["gpt"]["attn"]["query"]["kernel"].shape == (2, 16, 16)
+    assert p["converter"]["conv"]["conv"]["kernel"].shape == (3, 3, 16, 16)
+    assert p["fuser"]["ln1"]["scale"].shape == (2, 16)
+    k = p["analysis"]["P"]["conv"]["kernel"]
+    assert k.shape == (4, 3, 16, 16)  # 2 levels x 2 layers
+    assert not np.allclose(k[0], k[1]) and not np.allclose(k[0], k[2])
+    assert not np.allclose(k[0], p["synthesis"]["P"]["conv"]["kernel"][0])
+    assert not np.allclose(k[0], p["analysis"]["U"]["conv"]["kernel"][0])
+    expo = jax.eval_shape(WaveletNet(_tiny_wavelet(dilation_schedule="exponential")).init, KEY, x)
+    # dilations (1, 2): depths ceil(7/2) = 4 and ceil(7/4) = 2
+    assert expo["params"]["core"]["synthesis"]["U"]["ln"]["bias"].shape == (6, 16)
 
 
 def test_fixed_lifting_has_no_pu_params():
     cfg = _tiny_wavelet(lifting="haar")
-    p = WaveletNet(cfg).init(KEY, jnp.ones((1, 8, IN_DIM)))["params"]["core"]
-    assert not any(k.startswith(("analysis_", "synthesis_")) for k in p)
-    assert "splitter_0" in p and "converter_0" in p  # still learnable
+    p = jax.eval_shape(WaveletNet(cfg).init, KEY, jnp.ones((1, 8, IN_DIM)))["params"]["core"]
+    assert set(p) == {"splitter", "converter", "fuser"}  # splitters, converters learnable
 
 
 def test_tdiff_pusht_param_count():
@@ -412,7 +421,7 @@ def test_tdiff_pusht_param_count():
     shapes = jax.eval_shape(
         model.init, KEY, jnp.zeros((1, 16, 2)), jnp.zeros((1,)), jnp.zeros((1, 2, 20))
     )
-    n = count_params(shapes)
+    n = param_count(shapes)
     c = cfg.n_emb
     attn = 4 * (c * c + c)
     layer = 2 * attn + (c * 4 * c + 4 * c) + (4 * c * c + c) + 3 * 2 * c
@@ -536,3 +545,25 @@ def test_presets():
     assert dataclasses.replace(d, n_layer=4).levels == 3
     with pytest.raises(dataclasses.FrozenInstanceError):
         d.n_head = 256  # type: ignore[misc]
+
+
+def test_both_wavelet_configs_share_the_lifting_options_and_their_checks():
+    from wpjax.nn.wavelet import LiftingOptions
+
+    for cls in (WaveletConfig, DPWaveletConfig):
+        assert issubclass(cls, LiftingOptions)
+        cfg = cls.quick(n_levels=3, dilation=3)
+        assert cfg.dilations() == (3, 3, 3)  # "constant" is `dilation` at every level
+        assert cls.quick(n_levels=3, dilation_schedule="exponential").dilations() == (1, 2, 4)
+        assert cls.quick(n_levels=2, dilation_schedule=(1, 5)).dilations() == (1, 5)
+        for bad, match in (({"dilation_schedule": (1, 2, 3)}, "dilation_schedule"),
+                           ({"dilation": 0}, "dilation must be >= 1"),
+                           ({"converter": "gru"}, "converter must be one of"),
+                           ({"lifting": "db4"}, "lifting must be one of"),
+                           ({"lifting_depth": 0}, "lifting_depth"),
+                           ({"causal": False, "lifting": "db2"}, "causal")):
+            with pytest.raises(ValueError, match=match):
+                cls.quick(n_levels=2, **bad)
+    assert DPWaveletConfig.quick().levels == 2 and DPWaveletConfig.pusht().levels == 5
+    with pytest.raises(TypeError, match="use WaveletConfig or DPWaveletConfig"):
+        LiftingOptions()
