@@ -4,7 +4,7 @@
     python -m experiments.kitchen --preset gpu --max-seconds 530 --resume --out runs/kitchen-gpu
     python -m experiments.kitchen --preset gpu --methods wavelet_bet --ablation \\
         --max-seconds 530 --resume --out runs/kitchen-gpu   # Tables 5/6 (Wavelet-BeT reused)
-    python -m experiments.kitchen --preset cpu --ablation --out runs/kitchen-cpu
+    taskset -c 0 python -m experiments.kitchen --preset cpu --ablation --out runs/kitchen-cpu
     python -m experiments.kitchen eval --run runs/kitchen-gpu --n-envs 2000 --eval-seed 1
     python -m experiments.kitchen collect --n-demos 566 --data kitchen_demos.npz
 
