@@ -281,3 +281,13 @@ def test_report_on_an_empty_or_missing_folder(tmp_path, capsys):
     help_text = R.build_parser().format_help()
     assert all(f in help_text for f in ("--results", "--out", "--check"))
     assert re.search(r"exit 1 when --out differs", help_text)
+
+
+def test_the_committed_results_md_is_the_one_the_committed_bundles_give(monkeypatch):
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    if not (repo / "results").is_dir():
+        pytest.skip("no committed results/")
+    monkeypatch.chdir(repo)
+    assert R.main(["--results", "results", "--out", "RESULTS.md", "--check"]) == 0
