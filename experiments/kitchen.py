@@ -239,18 +239,25 @@ def ablation_config(cfg: bet.BeTConfig, method: str) -> bet.BeTConfig:
     return dataclasses.replace(cfg, trunk=dataclasses.replace(cfg.trunk, **change[method]))
 
 
+def _small_policies(*, vq_steps: int) -> tuple[tuple[str, Any], ...]:
+    """The quick and cpu presets' trunks: MinGPT 2 layers / 2 heads / 16 embd, WaveletNet 2
+    levels / 16 embd, VQ-BeT 2 x 8 codes (its tokenizer trained `vq_steps` steps); window 10,
+    16 bins, offset scale 100."""
+    common_bet = dict(n_bins=16, window=10, offset_scale=100.0)
+    return (
+        ("bet", bet.BeTConfig(trunk=MinGPTConfig.quick(), **common_bet)),
+        ("vqbet", vqbet.VQBeTConfig(
+            trunk=MinGPTConfig.quick(out_dim=32), window=10, vq_codes=8, vq_steps=vq_steps)),
+        ("wavelet_bet", bet.BeTConfig(trunk=WaveletConfig.quick(), **common_bet)),
+    )
+
+
 def quick() -> KitchenPreset:
     """2-core CPU, a few minutes: tiny trunks, 100 demos, 300 steps, 64 envs per seed."""
-    common_bet = dict(n_bins=16, window=10, offset_scale=100.0)
     return KitchenPreset(
         name="quick",
         n_demos=100,
-        policies=(
-            ("bet", bet.BeTConfig(trunk=MinGPTConfig.quick(), **common_bet)),
-            ("vqbet", vqbet.VQBeTConfig(
-                trunk=MinGPTConfig.quick(out_dim=32), window=10, vq_codes=8, vq_steps=300)),
-            ("wavelet_bet", bet.BeTConfig(trunk=WaveletConfig.quick(), **common_bet)),
-        ),
+        policies=_small_policies(vq_steps=300),
         train=dataclasses.replace(
             TrainConfig.quick(), steps=300, batch_size=64, lr=1e-3, weight_decay=0.01,
             grad_clip=1.0, log_every=50, ckpt_every=300, val_fraction=0.0,
@@ -458,19 +465,13 @@ def cpu(steps: int = CPU_STEPS) -> KitchenPreset:
     jobs slows it further); the run prints its projection from the measured step time and
     warns beyond 90 minutes.
     """
-    common_bet = dict(n_bins=16, window=10, offset_scale=100.0)
     train = dataclasses.replace(
         TrainConfig.bet_kitchen(steps=steps), lr=1e-3, weight_decay=0.01, log_every=250,
         ckpt_every=2500)
     return KitchenPreset(
         name="cpu",
         n_demos=566,
-        policies=(
-            ("bet", bet.BeTConfig(trunk=MinGPTConfig.quick(), **common_bet)),
-            ("vqbet", vqbet.VQBeTConfig(
-                trunk=MinGPTConfig.quick(out_dim=32), window=10, vq_codes=8, vq_steps=1000)),
-            ("wavelet_bet", bet.BeTConfig(trunk=WaveletConfig.quick(), **common_bet)),
-        ),
+        policies=_small_policies(vq_steps=1000),
         train=train,
         n_eval_envs=500,
         steps=steps,
